@@ -1,0 +1,27 @@
+"""jaxparticles: a differentiable particle engine in JAX.
+
+Point masses in phase space, forces derived from energies with `jax.grad`, diffrax solvers,
+and everything a pure function of pytrees, so `jax.jit`, `jax.vmap` and `jax.grad` pass through
+a whole simulation.
+"""
+
+from ._forces.base import (
+    AbstractDirectForce as AbstractDirectForce,
+    AbstractDissipation as AbstractDissipation,
+    AbstractForce as AbstractForce,
+    AbstractPotential as AbstractPotential,
+)
+from ._forces.constraint import Coincidence as Coincidence, Constraint as Constraint, Distance as Distance
+from ._forces.drag import Drag as Drag
+from ._forces.field import ForceField as ForceField, Potential as Potential
+from ._forces.gravity import Gravity as Gravity
+from ._forces.springs import Springs as Springs
+from ._numerics import safe_norm as safe_norm
+from ._particles import Particles as Particles, kinetic_energy as kinetic_energy
+from ._simulate import simulate as simulate
+from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
+from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
+from ._system import System as System
+from ._trajectory import Trajectory as Trajectory
+
+__version__ = "0.1.0"

@@ -1,0 +1,67 @@
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .._numerics import safe_norm, safe_unit
+from .._validation import as_float, as_index, check_index_range, check_nonnegative, check_scalar_or
+from .base import AbstractDissipation, AbstractPotential
+
+
+class Springs(AbstractPotential, AbstractDissipation):
+    r"""Damped springs between pairs of particles (the lecture's damped spring), vectorised.
+
+    With $l = x_1 - x_2$ for each pair, the energy and the dissipation are
+
+    $$U = \sum_s \tfrac{k_s}{2} (|l| - r)^2, \qquad D = \sum_s \tfrac{k_d}{2} \Big(\dot l \cdot \tfrac{l}{|l|}\Big)^2,$$
+
+    whose negative gradients are the lecture's force law
+    $f_1 = -\big[k_s(|l| - r) + k_d\, \dot l \cdot l/|l|\big]\, l/|l|$, $f_2 = -f_1$.
+    At $l = 0$ (coincident ends) the direction is undefined; the force along it is taken as 0
+    and every value and gradient stays finite.
+
+    **Arguments:**
+
+    - `pairs`: particle indices `(S, 2)`, integers in `[0, N)`.
+    - `stiffness`: $k_s$ (N/m), `>= 0`, a scalar shared by all springs or shape `(S,)`.
+    - `damping`: $k_d$ (N·s/m), `>= 0`, scalar or `(S,)`. Default 0.
+    - `rest_length`: $r$ (m), `>= 0`, scalar or `(S,)`. Default 0 (a zero-length spring).
+    """
+
+    pairs: Int[Array, "S 2"]
+    stiffness: Float[Array, "*S"]
+    damping: Float[Array, "*S"]
+    rest_length: Float[Array, "*S"]
+
+    def __init__(self, pairs, stiffness, damping=0.0, rest_length=0.0):
+        pairs = as_index(pairs, "Springs.pairs")
+        if pairs.ndim != 2 or pairs.shape[1] != 2:
+            raise ValueError(f"Springs.pairs: expected shape (S, 2), got shape {pairs.shape}")
+        check_index_range(pairs, None, "Springs.pairs")
+        s = pairs.shape[0]
+        for name, value in (("stiffness", stiffness), ("damping", damping), ("rest_length", rest_length)):
+            a = check_scalar_or(as_float(value, f"Springs.{name}"), (s,), f"Springs.{name}", "one per spring")
+            check_nonnegative(a, f"Springs.{name}")
+            setattr(self, name, a)
+        self.pairs = pairs
+
+    @classmethod
+    def from_positions(cls, pairs, x, stiffness, damping=0.0):
+        """Springs at rest in the configuration `x` `(N, d)`: `rest_length = |x[i] - x[j]|`."""
+        pairs = as_index(pairs, "Springs.pairs")
+        x = as_float(x, "x")
+        check_index_range(pairs, x.shape[0], "Springs.pairs")
+        rest = safe_norm(x[pairs[:, 0]] - x[pairs[:, 1]])
+        return cls(pairs, stiffness, damping, rest)
+
+    def check(self, x):
+        return check_index_range(self.pairs, x.shape[0], "Springs.pairs", x)
+
+    def potential_energy(self, x, m, t):
+        del m, t
+        l = x[self.pairs[:, 0]] - x[self.pairs[:, 1]]
+        return 0.5 * jnp.sum(self.stiffness * (safe_norm(l) - self.rest_length) ** 2)
+
+    def dissipation(self, x, v, m, t):
+        del m, t
+        i, j = self.pairs[:, 0], self.pairs[:, 1]
+        c_dot = jnp.sum((v[i] - v[j]) * safe_unit(x[i] - x[j]), axis=-1)
+        return 0.5 * jnp.sum(self.damping * c_dot**2)

@@ -1,0 +1,177 @@
+"""`simulate`: particles and a system in, a `Trajectory` out, through `diffrax.diffeqsolve`."""
+
+import math
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._particles import Particles
+from ._solver.symplectic_euler import SymplecticEuler
+from ._system import System
+from ._trajectory import Trajectory
+from ._validation import as_float, check_finite, is_concrete
+
+_ADAPTIVE_MAX_STEPS = 16**4
+
+
+def simulate(
+    system: System,
+    particles: Particles,
+    t1,
+    dt=None,
+    *,
+    t0=0.0,
+    solver: diffrax.AbstractSolver | None = None,
+    saveat=None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    max_steps: int | None = None,
+    throw: bool = True,
+) -> Trajectory:
+    r"""Integrate $\dot x = v$, $\dot v = f(x, v, t)/m$ from `t0` to `t1` with diffrax.
+
+    **Arguments:**
+
+    - `system`: the [`jaxparticles.System`][] of forces and colliders.
+    - `particles`: the initial [`jaxparticles.Particles`][] (pinned particles stay pinned).
+    - `t1`: end time (s).
+    - `dt`: the step (s): fixed with the default constant step size, the initial step with an
+        adaptive `stepsize_controller` (may then be `None` for diffrax to choose).
+    - `t0`: start time (s). Default 0.
+    - `solver`: any diffrax ODE solver — explicit (`diffrax.Tsit5()`), adaptive with a
+        controller, implicit for stiff springs (`diffrax.Kvaerno5()`) — or
+        [`jaxparticles.SymplecticEuler`][] (default) / [`jaxparticles.VelocityVerlet`][].
+        `diffrax.SemiImplicitEuler` is refused for systems with velocity-dependent forces: its
+        velocity update cannot see the velocity and would silently drop drag and damping.
+    - `saveat`: times to save at, `(T,)` in `[t0, t1]`, or a `diffrax.SaveAt` whose saved value
+        is the state. Default `None`: the final state only.
+    - `stepsize_controller`: default `diffrax.ConstantStepSize()`; e.g.
+        `diffrax.PIDController(rtol=1e-6, atol=1e-8)` with an adaptive solver.
+    - `adjoint`: how gradients are taken; default `diffrax.RecursiveCheckpointAdjoint()`. Use
+        `diffrax.ForwardMode()` for `jax.jvp`/`jax.jacfwd`.
+    - `max_steps`: step budget. Default: enough for `(t1 - t0)/dt` fixed steps (when those are
+        concrete), otherwise 65536.
+    - `throw`: if `True` (default) a failed solve raises an error saying what happened and what
+        to change; if `False` the failure is returned as `Trajectory.result` (errors as values).
+
+    **Returns:** a [`jaxparticles.Trajectory`][] with `ts` `(T,)`, `x` and `v` `(T, N, d)`.
+
+    Works under `jax.jit`, `jax.vmap` and `jax.grad` (with respect to the system's parameters,
+    the masses and the initial state).
+    """
+    if not isinstance(system, System):
+        raise ValueError(f"simulate: system must be a jaxparticles.System, got {type(system).__name__}")
+    if not isinstance(particles, Particles):
+        raise ValueError(f"simulate: particles must be jaxparticles.Particles, got {type(particles).__name__}")
+    solver = SymplecticEuler() if solver is None else solver
+    if not isinstance(solver, diffrax.AbstractSolver):
+        raise ValueError(f"simulate: solver must be a diffrax.AbstractSolver, got {type(solver).__name__}")
+    controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    fixed = isinstance(controller, diffrax.ConstantStepSize)
+    if fixed and dt is None:
+        raise ValueError("simulate: dt is required with a fixed step size (the default controller)")
+    for name, value in (("t0", t0), ("t1", t1), ("dt", dt)):
+        if value is not None:
+            check_finite(jnp.asarray(value), f"simulate: {name}")
+    if is_concrete(jnp.asarray(t1)) and is_concrete(jnp.asarray(t0)) and not float(t1) > float(t0):
+        raise ValueError(f"simulate: t1 must be greater than t0, got t0={float(t0)}, t1={float(t1)}")
+    if dt is not None and is_concrete(jnp.asarray(dt)) and not float(dt) > 0:
+        raise ValueError(f"simulate: dt must be > 0, got {float(dt)}")
+
+    x0 = system.check(particles)
+    y0 = (x0, particles.v)
+    args = (particles.m, particles.free)
+    terms = _terms(system, solver, particles)
+    saveat = _saveat(saveat, t0, t1)
+    if max_steps is None:
+        max_steps = _default_max_steps(fixed, t0, t1, dt)
+
+    sol = diffrax.diffeqsolve(
+        terms, solver, t0, t1, dt, y0, args=args,
+        saveat=saveat, stepsize_controller=controller, adjoint=adjoint, max_steps=max_steps, throw=False,
+    )
+    xs, vs = sol.ys
+    traj = Trajectory(ts=sol.ts, x=xs, v=vs, result=sol.result, num_steps=sol.stats["num_steps"])
+    if throw:
+        traj = _raise_on_failure(traj, max_steps)
+    return traj
+
+
+def _terms(system, solver, particles):
+    structure = solver.term_structure
+    if isinstance(structure, (tuple, list)):
+        # A split solver: one term sees only the velocity, the other only the position.
+        if len(structure) != 2:
+            raise ValueError(f"simulate: solver {type(solver).__name__} expects {len(structure)} terms; a particle system has one (or a position/velocity pair)")
+        if system.velocity_dependent:
+            names = sorted({type(f).__name__ for f in system.forces + system.colliders})
+            raise ValueError(
+                f"simulate: {type(solver).__name__} updates velocities from positions alone, so it "
+                f"would silently drop the velocity-dependent forces of this system ({', '.join(names)}: "
+                "drag, damping, friction). Use jaxparticles.SymplecticEuler() or "
+                "jaxparticles.VelocityVerlet() instead, which see the velocity."
+            )
+        zero_v = jnp.zeros_like(particles.v)
+        return (
+            diffrax.ODETerm(lambda t, v, args: v),
+            diffrax.ODETerm(lambda t, x, args: system.acceleration(t, x, zero_v, *args)),
+        )
+    return diffrax.ODETerm(system.vector_field)
+
+
+def _saveat(saveat, t0, t1):
+    if saveat is None:
+        return diffrax.SaveAt(t1=True)
+    if isinstance(saveat, diffrax.SaveAt):
+        return saveat
+    ts = as_float(saveat, "simulate: saveat")
+    if ts.ndim != 1 or ts.shape[0] == 0:
+        raise ValueError(f"simulate: saveat must be a 1-D array of times or a diffrax.SaveAt, got shape {ts.shape}")
+    if is_concrete(ts) and is_concrete(jnp.asarray(t0)) and is_concrete(jnp.asarray(t1)):
+        a = np.asarray(ts)
+        tol = 1e-6 * max(abs(float(t0)), abs(float(t1)), 1.0)
+        if a.min() < float(t0) - tol or a.max() > float(t1) + tol:
+            raise ValueError(f"simulate: saveat times must lie in [t0, t1] = [{float(t0)}, {float(t1)}], got [{a.min()}, {a.max()}]")
+        if np.any(np.diff(a) < 0):
+            raise ValueError("simulate: saveat times must be non-decreasing")
+        ts = jnp.clip(ts, float(t0), float(t1))
+    return diffrax.SaveAt(ts=ts)
+
+
+def _default_max_steps(fixed, t0, t1, dt):
+    if fixed and all(is_concrete(jnp.asarray(a)) for a in (t0, t1, dt)):
+        n = (float(t1) - float(t0)) / float(dt)
+        return max(int(math.ceil(n * (1 + 1e-6))) + 1, 1)
+    return _ADAPTIVE_MAX_STEPS
+
+
+_MESSAGES = (
+    "",
+    "jaxparticles.simulate: the solver used its whole step budget (max_steps={max_steps}) before "
+    "reaching t1. Pass a larger max_steps=, a larger dt, or looser tolerances for an adaptive solver.",
+    "jaxparticles.simulate: the adaptive step size fell below the controller's dtmin: the system is "
+    "too stiff for this solver here. Use an implicit solver (diffrax.Kvaerno5()), a smaller "
+    "stiffness, or lower dtmin.",
+    "jaxparticles.simulate: the solve failed ({diffrax_message}).",
+    "jaxparticles.simulate: the state became non-finite (NaN or inf) during the solve. The step is "
+    "most likely too large for the stiffest spring or contact: explicit solvers need roughly "
+    "dt < 2*sqrt(m/k) (and dt < m/k_d for damping). Reduce dt, or use an implicit solver such as "
+    "diffrax.Kvaerno5() with an adaptive stepsize_controller.",
+)
+
+
+def _raise_on_failure(traj: Trajectory, max_steps) -> Trajectory:
+    result = traj.result
+    finite_t = jnp.isfinite(traj.ts)[:, None, None]
+    nonfinite = jnp.any(finite_t & ~(jnp.isfinite(traj.x) & jnp.isfinite(traj.v)))
+    failed = result != diffrax.RESULTS.successful
+    index = jnp.where(
+        result == diffrax.RESULTS.max_steps_reached, 1,
+        jnp.where(result == diffrax.RESULTS.dt_min_reached, 2, jnp.where(failed, 3, jnp.where(nonfinite, 4, 0))),
+    )
+    msgs = [m.format(max_steps=max_steps, diffrax_message="a diffrax solver error; run with throw=False and read Trajectory.result") for m in _MESSAGES]
+    x = eqx.branched_error_if(traj.x, failed | nonfinite, index, msgs)
+    return eqx.tree_at(lambda t: t.x, traj, x)

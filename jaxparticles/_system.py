@@ -1,0 +1,135 @@
+"""A system: the forces and colliders acting on particles, and the one place forces are derived."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Scalar
+
+from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPotential
+from ._forces.field import ForceField
+from ._particles import Particles
+
+
+class System(eqx.Module):
+    r"""The forces (and colliders) acting on a set of particles.
+
+    Every force is derived here, and only here, from what the force objects declare:
+
+    $$f = -\frac{\partial U}{\partial x} - \frac{\partial D}{\partial v} + F_\text{direct},$$
+
+    with $U$ the summed potential energies, $D$ the summed dissipation functions and
+    $F_\text{direct}$ the summed direct forces. Both gradients are taken with `jax.grad`.
+
+    **Arguments:**
+
+    - `forces`: a sequence of [`jaxparticles.AbstractForce`][]s, e.g. `Gravity`, `Drag`,
+        `Springs`, `ForceField`, `Potential`, `Constraint`.
+    - `colliders`: a sequence of colliders. A collider contributes through the same interface as
+        a force (a contact energy, a damping/friction dissipation). Default: none.
+
+    A `System` is a pytree: its float fields (stiffness, damping, g, …) are leaves that
+    `jax.grad`, `jax.vmap` and optimisers see; index arrays ride along as integer leaves.
+    """
+
+    forces: tuple[AbstractForce, ...]
+    colliders: tuple[AbstractForce, ...]
+
+    def __init__(self, forces=(), colliders=()):
+        forces = (forces,) if isinstance(forces, AbstractForce) else tuple(forces)
+        colliders = (colliders,) if isinstance(colliders, AbstractForce) else tuple(colliders)
+        for field, items in (("forces", forces), ("colliders", colliders)):
+            for i, f in enumerate(items):
+                if not isinstance(f, AbstractForce):
+                    raise ValueError(
+                        f"System.{field}[{i}]: expected a jaxparticles force (an AbstractForce), "
+                        f"got {type(f).__name__}"
+                    )
+        self.forces, self.colliders = forces, colliders
+
+    @property
+    def _all(self):
+        return self.forces + self.colliders
+
+    @property
+    def velocity_dependent(self) -> bool:
+        """Whether any force may depend on velocity (dissipations, user direct forces).
+
+        A solver that updates velocities without seeing them (`diffrax.SemiImplicitEuler`)
+        would silently drop such a force."""
+        return any(
+            isinstance(f, (AbstractDissipation, AbstractDirectForce)) and not isinstance(f, ForceField)
+            for f in self._all
+        )
+
+    def check(self, p: Particles) -> Float[Array, "N d"]:
+        """Check every force against `p` (index ranges, dimensions); see `AbstractForce.check`.
+
+        Raises `ValueError` for concrete bad input; returns `p.x`, wrapped in run-time checks when
+        the force fields are traced."""
+        x = p.x
+        for f in self._all:
+            x = f.check(x)
+        return x
+
+    # -- the one place forces are derived -------------------------------------------------------
+
+    def _potential(self, x, m, t):
+        return sum((f.potential_energy(x, m, t) for f in self._all if isinstance(f, AbstractPotential)), jnp.zeros((), x.dtype))
+
+    def _dissipation(self, x, v, m, t):
+        return sum((f.dissipation(x, v, m, t) for f in self._all if isinstance(f, AbstractDissipation)), jnp.zeros((), x.dtype))
+
+    def _force(self, x, v, m, t):
+        f = jnp.zeros_like(x)
+        if any(isinstance(g, AbstractPotential) for g in self._all):
+            f = f - jax.grad(self._potential, argnums=0)(x, m, t)
+        if any(isinstance(g, AbstractDissipation) for g in self._all):
+            f = f - jax.grad(self._dissipation, argnums=1)(x, v, m, t)
+        for g in self._all:
+            if isinstance(g, AbstractDirectForce):
+                f = f + g.direct_force(x, v, m, t)
+        return f
+
+    # -- public ---------------------------------------------------------------------------------
+
+    def force(self, p: Particles, t: Scalar = 0.0) -> Float[Array, "N d"]:
+        """Total force (N) on each particle of `p` at time `t` (s), shape `(N, d)`.
+
+        Pinned particles are included (the load their pins carry); they do not move under it."""
+        x = self.check(p)
+        return self._force(x, p.v, p.m, jnp.asarray(t, x.dtype))
+
+    def potential_energy(self, p: Particles, t: Scalar = 0.0) -> Scalar:
+        """Total potential energy (J) of `p` at time `t`, a scalar."""
+        x = self.check(p)
+        return self._potential(x, p.m, jnp.asarray(t, x.dtype))
+
+    def dissipation(self, p: Particles, t: Scalar = 0.0) -> Scalar:
+        """Total Rayleigh dissipation function `D` (W/2) of `p` at time `t`, a scalar."""
+        x = self.check(p)
+        return self._dissipation(x, p.v, p.m, jnp.asarray(t, x.dtype))
+
+    def energy(self, p: Particles, t: Scalar = 0.0) -> Scalar:
+        """Total mechanical energy, kinetic plus potential (J), of `p` at time `t`."""
+        from ._particles import kinetic_energy
+
+        return kinetic_energy(p) + self.potential_energy(p, t)
+
+    def acceleration(self, t, x, v, m, free) -> Float[Array, "N d"]:
+        """`f/m` (m/s²) for state `(x, v)` `(N, d)`, masses `m` `(N,)`; zero where `free` is 0."""
+        return self._force(x, v, m, t) * (free / m)[:, None]
+
+    def vector_field(self, t, y, args):
+        r"""The phase-space derivative $(\dot x, \dot v) = (v, f/m)$ as a diffrax vector field.
+
+        **Arguments:**
+
+        - `t`: time (s).
+        - `y`: the state `(x, v)`, each `(N, d)`.
+        - `args`: `(m, free)`: masses `(N,)` and the free mask `(N,)` (`Particles.free`).
+
+        Use with `diffrax.ODETerm(system.vector_field)` and `args=(p.m, p.free)`.
+        """
+        x, v = y
+        m, free = args
+        return v, self.acceleration(t, x, v, m, free)
