@@ -22,6 +22,7 @@ from ._simulate import simulate as simulate
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
 from ._system import System as System
+from . import scenes as scenes
 from ._trajectory import Trajectory as Trajectory
 
 __version__ = "0.1.0"

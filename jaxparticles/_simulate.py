@@ -107,7 +107,7 @@ def _terms(system, solver, particles):
         if len(structure) != 2:
             raise ValueError(f"simulate: solver {type(solver).__name__} expects {len(structure)} terms; a particle system has one (or a position/velocity pair)")
         if system.velocity_dependent:
-            names = sorted({type(f).__name__ for f in system.forces + system.colliders})
+            names = sorted({type(f).__name__ for f in system.forces + system.colliders if System(forces=(f,)).velocity_dependent})
             raise ValueError(
                 f"simulate: {type(solver).__name__} updates velocities from positions alone, so it "
                 f"would silently drop the velocity-dependent forces of this system ({', '.join(names)}: "

@@ -1,0 +1,32 @@
+"""Independent references for the tests: the lecture's explicit force laws, written out in numpy."""
+
+import numpy as np
+
+
+def lecture_spring_forces(x, v, pairs, ks, kd, r):
+    """The lecture's damped spring, accumulated per particle:
+    f1 = -[ks(|l| - r) + kd (l_dot . l)/|l|] l/|l|, f2 = -f1, with l = x1 - x2."""
+    x, v = np.asarray(x, float), np.asarray(v, float)
+    pairs = np.asarray(pairs)
+    s = len(pairs)
+    ks, kd, r = (np.broadcast_to(np.asarray(a, float), (s,)) for a in (ks, kd, r))
+    f = np.zeros_like(x)
+    for k, (i, j) in enumerate(pairs):
+        l = x[i] - x[j]
+        ldot = v[i] - v[j]
+        n = np.linalg.norm(l)
+        f1 = -(ks[k] * (n - r[k]) + kd[k] * ldot @ l / n) * l / n
+        f[i] += f1
+        f[j] -= f1
+    return f
+
+
+def central_difference(fn, x, eps):
+    """Central finite-difference gradient of a scalar `fn` at array `x` (float64)."""
+    x = np.asarray(x, float)
+    g = np.zeros_like(x)
+    for idx in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[idx] = eps
+        g[idx] = (float(fn(x + e)) - float(fn(x - e))) / (2 * eps)
+    return g
