@@ -148,30 +148,42 @@ def _default_max_steps(fixed, t0, t1, dt):
     return _ADAPTIVE_MAX_STEPS
 
 
-_MESSAGES = (
-    "",
-    "jaxparticles.simulate: the solver used its whole step budget (max_steps={max_steps}) before "
+_HINTS = {
+    "max_steps_reached": "the solver used its whole step budget (max_steps={max_steps}) before "
     "reaching t1. Pass a larger max_steps=, a larger dt, or looser tolerances for an adaptive solver.",
-    "jaxparticles.simulate: the adaptive step size fell below the controller's dtmin: the system is "
-    "too stiff for this solver here. Use an implicit solver (diffrax.Kvaerno5()), a smaller "
-    "stiffness, or lower dtmin.",
-    "jaxparticles.simulate: the solve failed ({diffrax_message}).",
-    "jaxparticles.simulate: the state became non-finite (NaN or inf) during the solve. The step is "
-    "most likely too large for the stiffest spring or contact: explicit solvers need roughly "
-    "dt < 2*sqrt(m/k) (and dt < m/k_d for damping). Reduce dt, or use an implicit solver such as "
-    "diffrax.Kvaerno5() with an adaptive stepsize_controller.",
+    "dt_min_reached": "the adaptive step size fell below the controller's dtmin: the system is too "
+    "stiff for this solver here. Use an implicit solver (diffrax.Kvaerno5()), a smaller stiffness, "
+    "or a lower dtmin.",
+    "nonlinear_max_steps_reached": "an implicit solver's root finder did not converge. Use a smaller "
+    "dt, or pass the solver a root_finder with looser rtol/atol (e.g. diffrax.VeryChord(rtol=1e-8, atol=1e-8)).",
+    "nonlinear_divergence": "an implicit solver's root finder diverged. Use a smaller dt, a Newton root finder "
+    "(root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
+    "adaptive stepsize_controller so that diverging steps are retried smaller.",
+}
+_NONFINITE = (
+    "the state became non-finite (NaN or inf) during the solve. The step is most likely too large "
+    "for the stiffest spring or contact: explicit solvers need roughly dt < 2*sqrt(m/k) (and "
+    "dt < m/k_d for damping). Reduce dt, or use an implicit solver such as diffrax.Kvaerno5() with "
+    "an adaptive stepsize_controller."
 )
 
 
+def _messages(max_steps):
+    """One message per diffrax result code, then one for a non-finite state."""
+    names = {int(item._value): name for name, item in diffrax.RESULTS._name_to_item.items()}
+    msgs = []
+    for i, text in enumerate(diffrax.RESULTS._index_to_message):
+        hint = _HINTS.get(names.get(i, ""))
+        body = hint.format(max_steps=max_steps) if hint else f"the solve failed: {text}"
+        msgs.append(f"jaxparticles.simulate: {body}")
+    return msgs + [f"jaxparticles.simulate: {_NONFINITE}"]
+
+
 def _raise_on_failure(traj: Trajectory, max_steps) -> Trajectory:
-    result = traj.result
     finite_t = jnp.isfinite(traj.ts)[:, None, None]
     nonfinite = jnp.any(finite_t & ~(jnp.isfinite(traj.x) & jnp.isfinite(traj.v)))
-    failed = result != diffrax.RESULTS.successful
-    index = jnp.where(
-        result == diffrax.RESULTS.max_steps_reached, 1,
-        jnp.where(result == diffrax.RESULTS.dt_min_reached, 2, jnp.where(failed, 3, jnp.where(nonfinite, 4, 0))),
-    )
-    msgs = [m.format(max_steps=max_steps, diffrax_message="a diffrax solver error; run with throw=False and read Trajectory.result") for m in _MESSAGES]
+    failed = traj.result != diffrax.RESULTS.successful
+    msgs = _messages(max_steps)
+    index = jnp.where(failed, traj.result._value, len(msgs) - 1)
     x = eqx.branched_error_if(traj.x, failed | nonfinite, index, msgs)
     return eqx.tree_at(lambda t: t.x, traj, x)
