@@ -1,0 +1,73 @@
+"""Gradients of trajectories against central finite differences; jit, vmap and grad together."""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxparticles as jp
+from helpers import central_difference
+
+TS = jnp.linspace(0.1, 1.0, 10)
+
+
+def _loss(stiffness, damping, m, x0, v0, solver):
+    # A pinned 4-particle rope with gravity and drag; the loss weighs every saved position.
+    pairs = jnp.array([[0, 1], [1, 2], [2, 3], [1, 3]])
+    system = jp.System([jp.Gravity(jnp.array([0.0, -9.81])), jp.Drag(0.2),
+                        jp.Springs(pairs, stiffness, damping, jnp.array([0.3, 0.3, 0.3, 0.6]))])
+    p = jp.Particles(x0, v0, m, pinned=[0])
+    traj = jp.simulate(system, p, t1=1.0, dt=5e-3, solver=solver, saveat=TS)
+    w = jnp.arange(1.0, 1.0 + traj.x.size).reshape(traj.x.shape) / traj.x.size
+    return jnp.sum(w * traj.x**2) + 0.1 * jnp.sum(traj.v[-1] ** 2)
+
+
+def _args():
+    x0 = jnp.array([[0.0, 0.0], [0.3, 0.0], [0.6, 0.05], [0.9, 0.0]])
+    v0 = jnp.array([[0.0, 0.0], [0.0, 0.3], [0.2, 0.0], [0.0, -0.4]])
+    return (jnp.array([40.0, 50.0, 60.0, 20.0]), jnp.array(0.7), jnp.array([1.0, 0.5, 0.7, 0.9]), x0, v0)
+
+
+@pytest.mark.parametrize("solver", [jp.SymplecticEuler(), jp.VelocityVerlet(), diffrax.Tsit5()],
+                         ids=["symplectic_euler", "velocity_verlet", "tsit5"])
+def test_gradient_matches_finite_differences(x64, solver):
+    args = _args()
+    f = jax.jit(lambda *a: _loss(*a, solver))
+    grads = jax.grad(f, argnums=range(5))(*args)
+    for wrt, name in enumerate(["stiffness", "damping", "mass", "x0", "v0"]):
+        fd = central_difference(lambda a: f(*args[:wrt], a, *args[wrt + 1 :]), args[wrt], eps=1e-6)
+        assert np.all(np.isfinite(grads[wrt])), name
+        np.testing.assert_allclose(grads[wrt], fd, rtol=1e-6, atol=1e-8 * np.max(np.abs(fd)), err_msg=name)
+
+
+def test_jit_vmap_grad_through_simulate():
+    # Float32 (the default): a batch of stiffnesses, each gradient through its own simulation.
+    args = _args()
+    loss = lambda k: _loss(k * jnp.ones(4), *args[1:], jp.VelocityVerlet())
+    ks = jnp.array([30.0, 45.0, 60.0])
+    batched = jax.jit(jax.vmap(jax.value_and_grad(loss)))(ks)
+    for i, k in enumerate(ks):
+        value, grad = jax.value_and_grad(loss)(k)
+        np.testing.assert_allclose(batched[0][i], value, rtol=1e-5)
+        np.testing.assert_allclose(batched[1][i], grad, rtol=1e-4)
+    # and the same derivative by finite differences of the float32 losses, at float32 precision
+    fd = (loss(ks[1] + 0.5) - loss(ks[1] - 0.5)) / 1.0
+    np.testing.assert_allclose(batched[1][1], fd, rtol=2e-2)
+
+
+def test_gradient_wrt_whole_system_pytree(x64):
+    # eqx.filter_grad with respect to the System itself: every float leaf gets its derivative.
+    p, system = jp.scenes.rope(n=5, stiffness=80.0, damping=0.5, drag=0.1)
+
+    @jax.jit
+    def loss(sys):
+        return jnp.sum(jp.simulate(sys, p, t1=0.5, dt=5e-3, solver=jp.VelocityVerlet()).x[-1, :, 1])
+
+    g = eqx.filter_grad(loss)(system)
+    for where, step in [(lambda s: s.forces[1].stiffness, 1e-4), (lambda s: s.forces[1].damping, 1e-6),
+                        (lambda s: s.forces[2].k, 1e-6), (lambda s: s.forces[0].g, jnp.array([0.0, 1e-5]))]:
+        shifted = lambda e: eqx.tree_at(where, system, where(system) + e)
+        fd = (loss(shifted(step)) - loss(shifted(-step))) / 2
+        np.testing.assert_allclose(jnp.sum(where(g) * step), fd, rtol=1e-6)
