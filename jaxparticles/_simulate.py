@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._particles import Particles
+from ._solver.base import AbstractPartitionedSolver
 from ._solver.symplectic_euler import SymplecticEuler
 from ._system import System
 from ._trajectory import Trajectory
@@ -71,6 +72,12 @@ def simulate(
     controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     fixed = isinstance(controller, diffrax.ConstantStepSize)
+    if isinstance(solver, AbstractPartitionedSolver) and not isinstance(controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
+        raise ValueError(
+            f"simulate: {type(solver).__name__} takes fixed steps (it has no error estimate); use the "
+            "default constant step size, or an adaptive diffrax solver such as diffrax.Tsit5() with "
+            f"stepsize_controller={type(controller).__name__}"
+        )
     if fixed and dt is None:
         raise ValueError("simulate: dt is required with a fixed step size (the default controller)")
     for name, value in (("t0", t0), ("t1", t1), ("dt", dt)):
