@@ -71,6 +71,12 @@ def simulate(
         raise ValueError(f"simulate: solver must be a diffrax.AbstractSolver, got {type(solver).__name__}")
     controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if isinstance(adjoint, diffrax.BacksolveAdjoint) and isinstance(solver, AbstractPartitionedSolver) and "solver" not in adjoint.kwargs:
+        raise ValueError(
+            f"simulate: diffrax.BacksolveAdjoint solves the adjoint equation backwards with the forward "
+            f"solver by default, but {type(solver).__name__} needs a (position, velocity) state; pass "
+            "the adjoint its own solver: diffrax.BacksolveAdjoint(solver=diffrax.Tsit5())"
+        )
     fixed = isinstance(controller, diffrax.ConstantStepSize)
     if isinstance(solver, AbstractPartitionedSolver) and not isinstance(controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
         raise ValueError(

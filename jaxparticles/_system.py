@@ -31,8 +31,10 @@ class System(eqx.Module):
     `jax.grad`, `jax.vmap` and optimisers see; index arrays ride along as integer leaves.
     """
 
-    forces: tuple[AbstractForce, ...]
-    colliders: tuple[AbstractForce, ...]
+    # Stored as None when empty: an empty tuple inside the vector field's pytree breaks
+    # diffrax.BacksolveAdjoint (diffrax 0.7: `eqx.tree_at` on its solver state rejects `()`).
+    _forces: tuple[AbstractForce, ...] | None
+    _colliders: tuple[AbstractForce, ...] | None
 
     def __init__(self, forces=(), colliders=()):
         forces = (forces,) if isinstance(forces, AbstractForce) else tuple(forces)
@@ -44,7 +46,17 @@ class System(eqx.Module):
                         f"System.{field}[{i}]: expected a jaxparticles force (an AbstractForce), "
                         f"got {type(f).__name__}"
                     )
-        self.forces, self.colliders = forces, colliders
+        self._forces, self._colliders = forces or None, colliders or None
+
+    @property
+    def forces(self) -> tuple[AbstractForce, ...]:
+        """The forces, a tuple."""
+        return self._forces or ()
+
+    @property
+    def colliders(self) -> tuple[AbstractForce, ...]:
+        """The colliders, a tuple."""
+        return self._colliders or ()
 
     @property
     def _all(self):

@@ -71,3 +71,31 @@ def test_gradient_wrt_whole_system_pytree(x64):
         shifted = lambda e: eqx.tree_at(where, system, where(system) + e)
         fd = (loss(shifted(step)) - loss(shifted(-step))) / 2
         np.testing.assert_allclose(jnp.sum(where(g) * step), fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize("adjoint", ["recursive", "direct", "backsolve", "forward"])
+def test_every_adjoint_matches_finite_differences(x64, adjoint):
+    # d(loss)/d(stiffness, damping) by each of diffrax's adjoints through simulate.
+    p, system = jp.scenes.rope(n=4, stiffness=80.0, damping=0.5, drag=0.1)
+    tight = diffrax.PIDController(rtol=1e-10, atol=1e-10)
+    adj = {"recursive": diffrax.RecursiveCheckpointAdjoint(), "direct": diffrax.DirectAdjoint(),
+           "backsolve": diffrax.BacksolveAdjoint(solver=diffrax.Tsit5(), stepsize_controller=tight),
+           "forward": diffrax.ForwardMode()}[adjoint]
+
+    def loss(theta, adj):
+        s = eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system, (theta[0], theta[1]))
+        traj = jp.simulate(s, p, t1=0.5, dt=1e-3, solver=diffrax.Tsit5(), stepsize_controller=tight,
+                           adjoint=adj, saveat=jnp.array([0.25, 0.5]))
+        return jnp.sum(traj.x[..., 1] ** 2)
+
+    theta = jnp.array([80.0, 0.5])
+    derivative = jax.jacfwd if adjoint == "forward" else jax.grad
+    grad = jax.jit(derivative(lambda t: loss(t, adj)))(theta)
+    fd = central_difference(jax.jit(lambda t: loss(t, diffrax.RecursiveCheckpointAdjoint())), theta, eps=1e-5)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+
+
+def test_backsolve_with_a_fixed_step_solver_needs_its_own_solver():
+    p, system = jp.scenes.rope(n=3)
+    with pytest.raises(ValueError, match="BacksolveAdjoint"):
+        jp.simulate(system, p, t1=0.1, dt=1e-3, adjoint=diffrax.BacksolveAdjoint())
