@@ -5,6 +5,13 @@ and everything a pure function of pytrees, so `jax.jit`, `jax.vmap` and `jax.gra
 a whole simulation.
 """
 
+from ._colliders.base import (
+    AbstractCollider as AbstractCollider,
+    Contact as Contact,
+    damping_for_restitution as damping_for_restitution,
+    restitution_for_damping as restitution_for_damping,
+)
+from ._colliders.shapes import Box as Box, Plane as Plane, SDF as SDF, Sphere as Sphere
 from ._forces.base import (
     AbstractDirectForce as AbstractDirectForce,
     AbstractDissipation as AbstractDissipation,

@@ -1,0 +1,145 @@
+"""Colliders: geometry given by a signed distance, with a contact model.
+
+The soft contact model (the default, differentiable everywhere) is an energy and a dissipation
+like every other force, so `System` derives its forces with `jax.grad` in the same one place.
+"""
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Scalar
+
+from .._forces.base import AbstractDissipation, AbstractPotential
+from .._numerics import safe_unit
+from .._validation import as_float, check_nonnegative, check_positive, is_concrete
+
+
+class Contact(eqx.Module):
+    r"""Parameters of a collider's contact, every one a differentiable leaf.
+
+    Soft model (used by `jp.simulate` with any solver):
+
+    - `stiffness` $k$ (N/m): penetration energy $\tfrac k2 \delta^2$ for depth $\delta = \max(0, -d)$,
+        i.e. a normal force $k\delta$. At rest under gravity the depth is $mg/k$.
+    - `damping` $c$ (N·s/m): normal damping force $-c\, s(\delta)\, v_N$, switched on smoothly
+        over the first `damping_width` of depth ($s$ rises from 0 to 1 as a smoothstep).
+        [`jaxparticles.damping_for_restitution`][] gives $c$ for a wanted restitution.
+    - `friction` $k_f$ (s/m, the lecture's linear model): $f_f = -k_f N v_T$ with $N = k\delta$.
+    - `mu` $\mu$ (Coulomb, dimensionless): $f_f = -\mu N v_T / \sqrt{|v_T|^2 + \varepsilon^2}$.
+    - `friction_eps` $\varepsilon$ (m/s): the Coulomb smoothing speed, `> 0`. A particle held by
+        static friction creeps at a speed of order $\varepsilon$.
+    - `damping_width` (m): see `damping`; 0 switches damping on abruptly at contact.
+
+    Hard model (the lecture's, [`jaxparticles.HardContactEuler`][]): `restitution` $k_r$ in
+    [0, 1] in $v' = v_T - k_r v_N$, and `friction` $k_f$ in $f_f = -k_f(-n\cdot f)v_T$.
+    """
+
+    stiffness: Float[Array, ""]
+    damping: Float[Array, ""]
+    friction: Float[Array, ""]
+    mu: Float[Array, ""]
+    friction_eps: Float[Array, ""]
+    damping_width: Float[Array, ""]
+    restitution: Float[Array, ""]
+
+    def __init__(self, stiffness=1e4, damping=0.0, friction=0.0, mu=0.0, friction_eps=1e-2,
+                 damping_width=1e-3, restitution=1.0, *, owner="Contact"):
+        values = dict(stiffness=stiffness, damping=damping, friction=friction, mu=mu,
+                      friction_eps=friction_eps, damping_width=damping_width, restitution=restitution)
+        for name, value in values.items():
+            a = as_float(value, f"{owner}.{name}")
+            if a.shape != ():
+                raise ValueError(f"{owner}.{name}: expected a scalar, got shape {a.shape}")
+            (check_positive if name == "friction_eps" else check_nonnegative)(a, f"{owner}.{name}")
+            setattr(self, name, a)
+        if is_concrete(self.restitution) and float(self.restitution) > 1.0:
+            raise ValueError(f"{owner}.restitution: must lie in [0, 1], got {float(self.restitution)}")
+
+
+class AbstractCollider(AbstractPotential, AbstractDissipation):
+    """A collider: a signed distance `d(x)` (positive outside, m) and a [`jaxparticles.Contact`][].
+
+    Its outward normal is $\\nabla d$, computed with `jax.grad`. Subclasses implement
+    `signed_distance` for one point and `_dim` checks; the soft contact energy and dissipation
+    are shared here.
+    """
+
+    contact: eqx.AbstractVar[Contact]
+
+    @abc.abstractmethod
+    def signed_distance(self, x: Float[Array, " d"]) -> Scalar:
+        """Signed distance (m) of one point `x` `(d,)` from the surface: > 0 outside."""
+
+    @abc.abstractmethod
+    def dim(self) -> int | None:
+        """The spatial dimension the geometry is defined in, or None for any."""
+
+    def check(self, x):
+        d = self.dim()
+        if d is not None and d != x.shape[-1]:
+            raise ValueError(f"{type(self).__name__}: is {d}-dimensional but the particles have dimension {x.shape[-1]}")
+        return x
+
+    def normal(self, x: Float[Array, " d"]) -> Float[Array, " d"]:
+        """Unit outward normal at `x`: the normalised gradient of the signed distance."""
+        return safe_unit(jax.grad(self.signed_distance)(x))
+
+    # Convenient read access: `plane.stiffness` is `plane.contact.stiffness`.
+    stiffness = property(lambda self: self.contact.stiffness)
+    damping = property(lambda self: self.contact.damping)
+    friction = property(lambda self: self.contact.friction)
+    mu = property(lambda self: self.contact.mu)
+    restitution = property(lambda self: self.contact.restitution)
+
+    def depth(self, x: Float[Array, "N d"]) -> Float[Array, " N"]:
+        """Penetration depth `max(0, -d)` (m) of each particle."""
+        return jnp.maximum(-jax.vmap(self.signed_distance)(x), 0.0)
+
+    def potential_energy(self, x, m, t):
+        del m, t
+        return 0.5 * self.contact.stiffness * jnp.sum(self.depth(x) ** 2)
+
+    def dissipation(self, x, v, m, t):
+        del m, t
+        c = self.contact
+        depth = self.depth(x)
+        n = jax.vmap(self.normal)(x)
+        vn = jnp.sum(n * v, axis=-1)
+        vt = v - vn[:, None] * n
+        width = jnp.where(c.damping_width > 0, c.damping_width, 1.0)
+        u = jnp.where(c.damping_width > 0, jnp.clip(depth / width, 0.0, 1.0), (depth > 0).astype(depth.dtype))
+        switch = u * u * (3.0 - 2.0 * u)
+        normal_force = c.stiffness * depth
+        vt_sq = jnp.sum(vt * vt, axis=-1)
+        return jnp.sum(
+            0.5 * c.damping * switch * vn**2
+            + 0.5 * c.friction * normal_force * vt_sq
+            + c.mu * normal_force * jnp.sqrt(vt_sq + c.friction_eps**2)
+        )
+
+
+def damping_for_restitution(restitution, stiffness, mass):
+    r"""Normal damping $c$ (N·s/m) that gives coefficient of restitution `restitution` $e$ to a
+    particle of `mass` $m$ (kg) on soft contact of `stiffness` $k$ (N/m).
+
+    The contact is a damped linear oscillator while the particle penetrates; it leaves after half a
+    damped period with its speed multiplied by $e = \exp(-\zeta\pi/\sqrt{1 - \zeta^2})$,
+    $\zeta = c / (2\sqrt{km})$. Inverting,
+    $c = 2\sqrt{km}\,(-\ln e)/\sqrt{\pi^2 + \ln^2 e}$. Exact when damping acts over the whole
+    contact (`damping_width=0`) and gravity is small against the contact force; the smooth switch-on
+    makes the actual restitution slightly higher.
+    """
+    e = jnp.asarray(restitution)
+    log_e = jnp.log(e)
+    zeta = -log_e / jnp.sqrt(jnp.pi**2 + log_e**2)
+    return 2.0 * zeta * jnp.sqrt(stiffness * mass)
+
+
+def restitution_for_damping(damping, stiffness, mass):
+    r"""The inverse of [`jaxparticles.damping_for_restitution`][]: $e = \exp(-\zeta\pi/\sqrt{1-\zeta^2})$
+    (0 when the contact is critically damped or more)."""
+    zeta = damping / (2.0 * jnp.sqrt(stiffness * mass))
+    safe = jnp.minimum(zeta, 1.0 - 1e-7)
+    return jnp.where(zeta < 1.0, jnp.exp(-jnp.pi * safe / jnp.sqrt(1.0 - safe**2)), 0.0)

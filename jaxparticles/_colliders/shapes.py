@@ -1,0 +1,148 @@
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._forces.base import wrap_fn
+from .._numerics import safe_norm
+from .._validation import as_float, check_finite, check_positive, is_concrete
+from .base import AbstractCollider, Contact
+
+
+def _point(value, name, dim=None):
+    a = as_float(value, name)
+    if a.ndim != 1 or not 1 <= a.shape[0] <= 3 or (dim is not None and a.shape[0] != dim):
+        want = f"({dim},)" if dim is not None else "(d,) with d in 1..3"
+        raise ValueError(f"{name}: expected shape {want}, got shape {a.shape}")
+    check_finite(a, name)
+    return a
+
+
+_CONTACT_DOC = """
+    Contact keywords (see [`jaxparticles.Contact`][]): `stiffness` (N/m, default 1e4),
+    `damping` (N·s/m, default 0), `friction` (the lecture's $k_f$, default 0), `mu` (Coulomb,
+    default 0), `friction_eps` (m/s, default 0.01), `damping_width` (m, default 1e-3),
+    `restitution` (hard model, default 1). Or pass a ready `contact=jp.Contact(...)`.
+"""
+
+
+def _contact(owner, contact, kwargs):
+    if contact is not None:
+        if kwargs:
+            raise ValueError(f"{owner}: pass either contact= or contact keywords ({', '.join(kwargs)}), not both")
+        if not isinstance(contact, Contact):
+            raise ValueError(f"{owner}.contact: expected a jaxparticles.Contact, got {type(contact).__name__}")
+        return contact
+    return Contact(owner=owner, **kwargs)
+
+
+class Plane(AbstractCollider):
+    r"""The plane through `point` with normal `normal`; `d(x) = (x - p)\cdot n/|n|` (> 0 on the
+    side the normal points to). A line in 2-D, a point with a direction in 1-D.
+
+    **Arguments:** `point` `(d,)` (m), `normal` `(d,)` (nonzero; normalised here), then contact
+    parameters, positionally as in `Plane(point, normal, stiffness, damping, friction)`.
+    """ + _CONTACT_DOC
+
+    point: Float[Array, " d"]
+    normal_vector: Float[Array, " d"]
+    contact: Contact
+
+    def __init__(self, point, normal, stiffness=1e4, damping=0.0, friction=0.0, *, contact=None, **kwargs):
+        self.point = _point(point, "Plane.point")
+        n = _point(normal, "Plane.normal", self.point.shape[0])
+        if is_concrete(n) and not float(jnp.sum(n * n)) > 0:
+            raise ValueError("Plane.normal: must be nonzero")
+        self.normal_vector = n / safe_norm(n)
+        if contact is None:
+            kwargs = dict(stiffness=stiffness, damping=damping, friction=friction, **kwargs)
+        self.contact = _contact("Plane", contact, kwargs)
+
+    def dim(self):
+        return self.point.shape[0]
+
+    def signed_distance(self, x):
+        return jnp.dot(x - self.point, self.normal_vector)
+
+
+class Sphere(AbstractCollider):
+    r"""A ball (a disc in 2-D) of `radius` around `center`: `d(x) = |x - c| - r` outside it, or,
+    with `inside=True`, a spherical container (a bowl): `d(x) = r - |x - c|`.
+
+    **Arguments:** `center` `(d,)` (m), `radius` (m, > 0), `inside` (default False), then contact
+    parameters.
+    """ + _CONTACT_DOC
+
+    center: Float[Array, " d"]
+    radius: Float[Array, ""]
+    inside: bool
+    contact: Contact
+
+    def __init__(self, center, radius, inside: bool = False, *, contact=None, **kwargs):
+        self.center = _point(center, "Sphere.center")
+        radius = as_float(radius, "Sphere.radius")
+        if radius.shape != ():
+            raise ValueError(f"Sphere.radius: expected a scalar, got shape {radius.shape}")
+        check_positive(radius, "Sphere.radius")
+        self.radius, self.inside = radius, bool(inside)
+        self.contact = _contact("Sphere", contact, kwargs)
+
+    def dim(self):
+        return self.center.shape[0]
+
+    def signed_distance(self, x):
+        d = safe_norm(x - self.center) - self.radius
+        return -d if self.inside else d
+
+
+class Box(AbstractCollider):
+    r"""An axis-aligned box with `center` and `half_extents`, as an obstacle (`d > 0` outside),
+    or, with `inside=True`, a container (`d > 0` inside). The exact box signed distance:
+    $q = |x - c| - h$, $d = |\max(q, 0)| + \min(\max_i q_i, 0)$.
+
+    **Arguments:** `center` `(d,)`, `half_extents` `(d,)` (m, > 0), `inside`, contact parameters.
+    """ + _CONTACT_DOC
+
+    center: Float[Array, " d"]
+    half_extents: Float[Array, " d"]
+    inside: bool
+    contact: Contact
+
+    def __init__(self, center, half_extents, inside: bool = False, *, contact=None, **kwargs):
+        self.center = _point(center, "Box.center")
+        self.half_extents = _point(half_extents, "Box.half_extents", self.center.shape[0])
+        check_positive(self.half_extents, "Box.half_extents")
+        self.inside = bool(inside)
+        self.contact = _contact("Box", contact, kwargs)
+
+    def dim(self):
+        return self.center.shape[0]
+
+    def signed_distance(self, x):
+        q = jnp.abs(x - self.center) - self.half_extents
+        d = safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
+        return -d if self.inside else d
+
+
+class SDF(AbstractCollider):
+    r"""Any geometry given as a signed distance function `fn(x) -> d` of one point `x` `(d,)`
+    (m; > 0 outside). `fn` may be an `eqx.Module` with differentiable parameters. The normal is
+    `jax.grad(fn)`, so `fn` should be a true distance (|∇d| = 1) near the surface for the contact
+    stiffness to mean N/m.
+
+    **Arguments:** `fn`, then contact parameters.
+    """ + _CONTACT_DOC
+
+    fn: object
+    contact: Contact
+
+    def __init__(self, fn, *, contact=None, **kwargs):
+        self.fn = wrap_fn(fn, "SDF.fn")
+        self.contact = _contact("SDF", contact, kwargs)
+
+    def dim(self):
+        return None
+
+    def signed_distance(self, x):
+        d = jnp.asarray(self.fn(x))
+        if d.shape != ():
+            raise ValueError(f"SDF.fn: must return a scalar distance for one point, got shape {d.shape}")
+        return d
