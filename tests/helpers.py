@@ -22,11 +22,13 @@ def lecture_spring_forces(x, v, pairs, ks, kd, r):
 
 
 def central_difference(fn, x, eps):
-    """Central finite-difference gradient of a scalar `fn` at array `x` (float64)."""
+    """Central finite-difference gradient of a scalar `fn` at array `x` (float64); `eps` is a
+    scalar or one step per entry of `x`."""
     x = np.asarray(x, float)
+    eps = np.broadcast_to(np.asarray(eps, float), x.shape)
     g = np.zeros_like(x)
     for idx in np.ndindex(x.shape):
         e = np.zeros_like(x)
-        e[idx] = eps
-        g[idx] = (float(fn(x + e)) - float(fn(x - e))) / (2 * eps)
+        e[idx] = eps[idx]
+        g[idx] = (float(fn(x + e)) - float(fn(x - e))) / (2 * eps[idx])
     return g
