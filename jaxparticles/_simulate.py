@@ -9,6 +9,7 @@ import numpy as np
 
 from ._particles import Particles
 from ._solver.base import AbstractPartitionedSolver
+from ._solver.hard_contact import HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler
 from ._system import System
 from ._trajectory import Trajectory
@@ -94,7 +95,14 @@ def simulate(
     if dt is not None and is_concrete(jnp.asarray(dt)) and not float(dt) > 0:
         raise ValueError(f"simulate: dt must be > 0, got {float(dt)}")
 
-    x0 = system.check(particles)
+    if isinstance(solver, HardContactEuler):
+        # The lecture's hard model replaces the colliders' soft forces by velocity resets.
+        if solver.colliders is None:
+            solver = HardContactEuler(system.colliders, solver.distance_tol, solver.velocity_tol)
+        x0 = system.check(particles)
+        system = System(forces=system.forces)
+    else:
+        x0 = system.check(particles)
     y0 = (x0, particles.v)
     args = (particles.m, particles.free)
     terms = _terms(system, solver, particles)

@@ -1,4 +1,5 @@
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .._forces.base import wrap_fn
@@ -49,7 +50,7 @@ class Plane(AbstractCollider):
     def __init__(self, point, normal, stiffness=1e4, damping=0.0, friction=0.0, *, contact=None, **kwargs):
         self.point = _point(point, "Plane.point")
         n = _point(normal, "Plane.normal", self.point.shape[0])
-        if is_concrete(n) and not float(jnp.sum(n * n)) > 0:
+        if is_concrete(n) and not np.sum(np.asarray(n) ** 2) > 0:
             raise ValueError("Plane.normal: must be nonzero")
         self.normal_vector = n / safe_norm(n)
         if contact is None:
