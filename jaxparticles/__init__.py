@@ -26,6 +26,7 @@ from ._forces.springs import Springs as Springs
 from ._numerics import safe_norm as safe_norm
 from ._particles import Particles as Particles, kinetic_energy as kinetic_energy
 from ._simulate import simulate as simulate
+from ._simulate_exact import simulate_exact as simulate_exact
 from ._solver.hard_contact import HardContactEuler as HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet

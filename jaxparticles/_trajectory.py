@@ -13,7 +13,10 @@ class Trajectory(eqx.Module):
     - `v`: velocities (m/s), shape `(T, N, d)`.
     - `result`: a `diffrax.RESULTS`: `successful`, or why the solve stopped (only seen with
         `simulate(..., throw=False)`; otherwise a failure raises).
-    - `num_steps`: number of solver steps taken (accepted and rejected), a scalar.
+    - `num_steps`: number of solver steps taken (accepted and rejected), a scalar; for
+        `simulate_exact`, the number of impacts.
+    - `impacts`: impact times `(K,)` from [`jaxparticles.simulate_exact`][] (`inf` where unused);
+        `None` otherwise.
 
     `traj.x[-1]` is the state at the last save time (`t1` by default).
     """
@@ -23,3 +26,4 @@ class Trajectory(eqx.Module):
     v: Float[Array, "T N d"]
     result: diffrax.RESULTS
     num_steps: Int[Array, ""]
+    impacts: Float[Array, " K"] | None = None
