@@ -2,9 +2,10 @@
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._validation import as_float, check_finite, check_index_range, check_positive
+from ._validation import as_float, check_index_range, concrete
 
 
 class Particles(eqx.Module):
@@ -41,14 +42,11 @@ class Particles(eqx.Module):
         v = jnp.zeros_like(x) if v is None else as_float(v, "Particles.v")
         if v.shape != x.shape:
             raise ValueError(f"Particles.v: expected shape {x.shape} like x, got shape {v.shape}")
-        m = as_float(m, "Particles.m")
+        m = as_float(m, "Particles.m", sign="positive")
         if m.shape == ():
             m = jnp.broadcast_to(m, (n,))
         if m.shape != (n,):
             raise ValueError(f"Particles.m: expected shape ({n},) or a scalar, got shape {m.shape}")
-        check_finite(x, "Particles.x")
-        check_finite(v, "Particles.v")
-        check_positive(m, "Particles.m")
         self.x, self.v, self.m = x, v, m
         self.pinned = _pinned_mask(pinned, n)
 
@@ -73,17 +71,24 @@ class Particles(eqx.Module):
 def _pinned_mask(pinned, n: int):
     if pinned is None:
         return None
-    p = jnp.asarray(pinned)
-    if p.dtype == jnp.bool_:
-        if p.shape != (n,):
-            raise ValueError(f"Particles.pinned: a boolean mask must have shape ({n},), got {p.shape}")
+    raw = concrete(pinned)
+    if raw is None:  # traced: a boolean mask
+        p = jnp.asarray(pinned)
+        if p.dtype != jnp.bool_ or p.shape != (n,):
+            raise ValueError(f"Particles.pinned: a traced value must be a boolean mask of shape ({n},), got {p.dtype}{p.shape}")
         return p
-    if not jnp.issubdtype(p.dtype, jnp.integer):
-        raise ValueError(f"Particles.pinned: expected a boolean mask or integer indices, got dtype {p.dtype}")
-    if p.ndim != 1:
-        raise ValueError(f"Particles.pinned: indices must be 1-D, got shape {p.shape}")
-    check_index_range(p, n, "Particles.pinned")
-    return jnp.zeros((n,), bool).at[p].set(True)
+    if raw.dtype == bool:
+        if raw.shape != (n,):
+            raise ValueError(f"Particles.pinned: a boolean mask must have shape ({n},), got {raw.shape}")
+        return raw
+    if raw.dtype.kind not in "iu":
+        raise ValueError(f"Particles.pinned: expected a boolean mask or integer indices, got dtype {raw.dtype}")
+    if raw.ndim != 1:
+        raise ValueError(f"Particles.pinned: indices must be 1-D, got shape {raw.shape}")
+    check_index_range(raw, n, "Particles.pinned")
+    mask = np.zeros(n, bool)
+    mask[raw] = True
+    return mask
 
 
 def kinetic_energy(p: Particles) -> Float[Array, ""]:

@@ -1,9 +1,11 @@
 """`simulate`: particles and a system in, a `Trajectory` out, through `diffrax.diffeqsolve`."""
 
+import functools
 import math
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -13,7 +15,7 @@ from ._solver.hard_contact import HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler
 from ._system import System
 from ._trajectory import Trajectory
-from ._validation import as_float, check_finite, is_concrete
+from ._validation import as_float, concrete
 
 _ADAPTIVE_MAX_STEPS = 16**4
 
@@ -87,13 +89,14 @@ def simulate(
         )
     if fixed and dt is None:
         raise ValueError("simulate: dt is required with a fixed step size (the default controller)")
-    for name, value in (("t0", t0), ("t1", t1), ("dt", dt)):
-        if value is not None:
-            check_finite(jnp.asarray(value), f"simulate: {name}")
-    if is_concrete(jnp.asarray(t1)) and is_concrete(jnp.asarray(t0)) and not float(t1) > float(t0):
-        raise ValueError(f"simulate: t1 must be greater than t0, got t0={float(t0)}, t1={float(t1)}")
-    if dt is not None and is_concrete(jnp.asarray(dt)) and not float(dt) > 0:
-        raise ValueError(f"simulate: dt must be > 0, got {float(dt)}")
+    t0_, t1_, dt_ = concrete(t0), concrete(t1), concrete(dt) if dt is not None else None
+    for name, value in (("t0", t0_), ("t1", t1_), ("dt", dt_)):
+        if value is not None and not np.all(np.isfinite(value)):
+            raise ValueError(f"simulate: {name} must be finite, got {value}")
+    if t0_ is not None and t1_ is not None and not float(t1_) > float(t0_):
+        raise ValueError(f"simulate: t1 must be greater than t0, got t0={float(t0_)}, t1={float(t1_)}")
+    if dt_ is not None and not float(dt_) > 0:
+        raise ValueError(f"simulate: dt must be > 0, got {float(dt_)}")
 
     if isinstance(solver, HardContactEuler):
         # The lecture's hard model replaces the colliders' soft forces by velocity resets.
@@ -148,23 +151,25 @@ def _saveat(saveat, t0, t1):
         return diffrax.SaveAt(t1=True)
     if isinstance(saveat, diffrax.SaveAt):
         return saveat
+    raw, t0_, t1_ = concrete(saveat), concrete(t0), concrete(t1)
     ts = as_float(saveat, "simulate: saveat")
     if ts.ndim != 1 or ts.shape[0] == 0:
         raise ValueError(f"simulate: saveat must be a 1-D array of times or a diffrax.SaveAt, got shape {ts.shape}")
-    if is_concrete(ts) and is_concrete(jnp.asarray(t0)) and is_concrete(jnp.asarray(t1)):
-        a = np.asarray(ts)
-        tol = 1e-6 * max(abs(float(t0)), abs(float(t1)), 1.0)
-        if a.min() < float(t0) - tol or a.max() > float(t1) + tol:
-            raise ValueError(f"simulate: saveat times must lie in [t0, t1] = [{float(t0)}, {float(t1)}], got [{a.min()}, {a.max()}]")
+    if raw is not None and t0_ is not None and t1_ is not None:
+        a, lo, hi = raw.astype(float), float(t0_), float(t1_)
+        tol = 1e-6 * max(abs(lo), abs(hi), 1.0)
+        if a.min() < lo - tol or a.max() > hi + tol:
+            raise ValueError(f"simulate: saveat times must lie in [t0, t1] = [{lo}, {hi}], got [{a.min()}, {a.max()}]")
         if np.any(np.diff(a) < 0):
             raise ValueError("simulate: saveat times must be non-decreasing")
-        ts = jnp.clip(ts, float(t0), float(t1))
+        ts = jnp.clip(ts, lo, hi)
     return diffrax.SaveAt(ts=ts)
 
 
 def _default_max_steps(fixed, t0, t1, dt):
-    if fixed and all(is_concrete(jnp.asarray(a)) for a in (t0, t1, dt)):
-        n = (float(t1) - float(t0)) / float(dt)
+    values = [concrete(a) for a in (t0, t1, dt)]
+    if fixed and all(v is not None for v in values):
+        n = (float(values[1]) - float(values[0])) / float(values[2])
         return max(int(math.ceil(n * (1 + 1e-6))) + 1, 1)
     return _ADAPTIVE_MAX_STEPS
 
@@ -206,5 +211,27 @@ def _raise_on_failure(traj: Trajectory, max_steps) -> Trajectory:
     failed = traj.result != diffrax.RESULTS.successful
     msgs = _messages(max_steps)
     index = jnp.where(failed, traj.result._value, len(msgs) - 1)
-    x = eqx.branched_error_if(traj.x, failed | nonfinite, index, msgs)
+    x = _error_if_kept(traj.x, failed | nonfinite, index, tuple(msgs))
     return eqx.tree_at(lambda t: t.x, traj, x)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _error_if_kept(x, pred, index, msgs):
+    """`eqx.branched_error_if` that also survives `jax.jit(jax.grad(...))` and `jit(jacfwd)`.
+
+    Under a jitted derivative the forward value of `x` is often not needed, and XLA removes the
+    check with it: a failed solve would then return a silent, meaningless gradient. Here the
+    tangent reads the checked value, so the check always runs (in both AD modes)."""
+    return eqx.branched_error_if(x, pred, index, msgs)
+
+
+@_error_if_kept.defjvp
+def _error_if_kept_jvp(msgs, primals, tangents):
+    x, pred, index = primals
+    tx = tangents[0]
+    checked = eqx.branched_error_if(x, pred, index, msgs)
+    # A factor (1 + 0 * checked) is needed by both the tangent and its transpose, so neither
+    # mode can drop the check; 0 * c is not folded for floats (it is NaN for an infinite c).
+    keep = 1.0 + 0.0 * jax.lax.stop_gradient(checked.reshape(-1)[0])
+    return checked, tx * keep.astype(tx.dtype)
+

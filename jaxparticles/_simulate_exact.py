@@ -11,7 +11,7 @@ from ._particles import Particles
 from ._simulate import _saveat
 from ._system import System
 from ._trajectory import Trajectory
-from ._validation import is_concrete
+from ._validation import concrete
 
 
 def simulate_exact(
@@ -74,8 +74,9 @@ def simulate_exact(
     term = diffrax.ODETerm(System(forces=system.forces).vector_field)
     n = particles.n
     pairs = [(i, c) for c in range(len(colliders)) for i in range(n)]
-    if is_concrete(free):
-        pairs = [(i, c) for i, c in pairs if float(free[i]) > 0]
+    free_now = concrete(free) if particles.pinned is None else concrete(particles.pinned)
+    if free_now is not None and particles.pinned is not None:
+        pairs = [(i, c) for i, c in pairs if not free_now[i]]
 
     def cond(i, c):
         return lambda t, y, args, **kw: colliders[c].signed_distance(y[0][i])

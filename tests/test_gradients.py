@@ -99,3 +99,16 @@ def test_backsolve_with_a_fixed_step_solver_needs_its_own_solver():
     p, system = jp.scenes.rope(n=3)
     with pytest.raises(ValueError, match="BacksolveAdjoint"):
         jp.simulate(system, p, t1=0.1, dt=1e-3, adjoint=diffrax.BacksolveAdjoint())
+
+
+def test_jitted_gradient_of_a_long_fixed_step_rollout(x64):
+    # 9e4 steps: the default step budget must be computed from t1/dt inside jit too, and the
+    # jitted gradient must equal finite differences.
+    def loss(v):
+        p = jp.Particles(jnp.array([[1.0]]), jnp.array([[v]]))
+        s = jp.System([jp.Gravity(jnp.array([-9.81])), jp.Springs(jnp.array([[0, 0]]), 0.0)],
+                      colliders=[jp.Plane(jnp.zeros(1), jnp.array([1.0]), stiffness=1e4, damping=30.0, damping_width=1e-2)])
+        return jp.simulate(s, p, t1=0.9, dt=1e-5, solver=jp.VelocityVerlet()).x[-1, 0, 0]
+    g = jax.jit(jax.grad(loss))(0.05)
+    fd = (loss(0.05 + 1e-6) - loss(0.05 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-5)

@@ -162,3 +162,32 @@ def test_coincident_particles_give_finite_forces_and_gradients():
     q = jp.Particles(jnp.array([[0.0, 0.0], [0.3, -0.4]]))
     f = jp.System([jp.Springs(jnp.array([[0, 1]]), 10.0)]).force(q)
     np.testing.assert_allclose(f[0], -10.0 * (q.x[0] - q.x[1]), rtol=1e-6)
+
+
+def test_validation_runs_inside_jit():
+    # Inside jax.jit even constants are tracers once converted; checks read the raw input.
+    @jax.jit
+    def build(k):
+        return jp.System([jp.Springs(jnp.array([[0, 1]]), -1.0)]).force(jp.Particles(X2))
+    with pytest.raises(ValueError, match="Springs.stiffness"):
+        build(1.0)
+
+    @jax.jit
+    def out_of_range(k):
+        return jp.System([jp.Springs([[0, 3]], k)]).force(jp.Particles(X2))
+    with pytest.raises(ValueError, match="Springs.pairs"):
+        out_of_range(1.0)
+
+
+def test_failures_are_raised_under_jitted_derivatives():
+    # XLA would remove an unused forward check under jit(grad); the failure must still raise,
+    # never return a silent, meaningless gradient.
+    p, system = jp.scenes.rope(n=4)
+
+    def loss(k, **kw):
+        s = eqx.tree_at(lambda s: s.forces[1].stiffness, system, k)
+        return jnp.sum(jp.simulate(s, p, t1=1.0, dt=1e-3, max_steps=100, **kw).x)
+
+    for f in (jax.jit(jax.grad(loss)), jax.jit(jax.jacfwd(lambda k: loss(k, adjoint=diffrax.ForwardMode())))):
+        with pytest.raises(Exception, match="step budget"):
+            jax.block_until_ready(f(100.0))

@@ -13,7 +13,7 @@ from jaxtyping import Array, Float, Scalar
 
 from .._forces.base import AbstractDissipation, AbstractPotential
 from .._numerics import safe_unit
-from .._validation import as_float, check_nonnegative, check_positive, is_concrete
+from .._validation import as_float, concrete
 
 
 class Contact(eqx.Module):
@@ -49,13 +49,13 @@ class Contact(eqx.Module):
         values = dict(stiffness=stiffness, damping=damping, friction=friction, mu=mu,
                       friction_eps=friction_eps, damping_width=damping_width, restitution=restitution)
         for name, value in values.items():
-            a = as_float(value, f"{owner}.{name}")
+            a = as_float(value, f"{owner}.{name}", sign="positive" if name == "friction_eps" else "nonnegative")
             if a.shape != ():
                 raise ValueError(f"{owner}.{name}: expected a scalar, got shape {a.shape}")
-            (check_positive if name == "friction_eps" else check_nonnegative)(a, f"{owner}.{name}")
             setattr(self, name, a)
-        if is_concrete(self.restitution) and float(self.restitution) > 1.0:
-            raise ValueError(f"{owner}.restitution: must lie in [0, 1], got {float(self.restitution)}")
+        kr = concrete(restitution)
+        if kr is not None and float(kr) > 1.0:
+            raise ValueError(f"{owner}.restitution: must lie in [0, 1], got {float(kr)}")
 
 
 class AbstractCollider(AbstractPotential, AbstractDissipation):

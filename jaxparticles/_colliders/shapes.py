@@ -4,16 +4,15 @@ from jaxtyping import Array, Float
 
 from .._forces.base import wrap_fn
 from .._numerics import safe_norm
-from .._validation import as_float, check_finite, check_positive, is_concrete
+from .._validation import as_float, concrete
 from .base import AbstractCollider, Contact
 
 
-def _point(value, name, dim=None):
-    a = as_float(value, name)
+def _point(value, name, dim=None, sign=None):
+    a = as_float(value, name, sign=sign)
     if a.ndim != 1 or not 1 <= a.shape[0] <= 3 or (dim is not None and a.shape[0] != dim):
         want = f"({dim},)" if dim is not None else "(d,) with d in 1..3"
         raise ValueError(f"{name}: expected shape {want}, got shape {a.shape}")
-    check_finite(a, name)
     return a
 
 
@@ -50,7 +49,8 @@ class Plane(AbstractCollider):
     def __init__(self, point, normal, stiffness=1e4, damping=0.0, friction=0.0, *, contact=None, **kwargs):
         self.point = _point(point, "Plane.point")
         n = _point(normal, "Plane.normal", self.point.shape[0])
-        if is_concrete(n) and not np.sum(np.asarray(n) ** 2) > 0:
+        raw = concrete(normal)
+        if raw is not None and not np.sum(raw.astype(float) ** 2) > 0:
             raise ValueError("Plane.normal: must be nonzero")
         self.normal_vector = n / safe_norm(n)
         if contact is None:
@@ -79,10 +79,9 @@ class Sphere(AbstractCollider):
 
     def __init__(self, center, radius, inside: bool = False, *, contact=None, **kwargs):
         self.center = _point(center, "Sphere.center")
-        radius = as_float(radius, "Sphere.radius")
+        radius = as_float(radius, "Sphere.radius", sign="positive")
         if radius.shape != ():
             raise ValueError(f"Sphere.radius: expected a scalar, got shape {radius.shape}")
-        check_positive(radius, "Sphere.radius")
         self.radius, self.inside = radius, bool(inside)
         self.contact = _contact("Sphere", contact, kwargs)
 
@@ -109,8 +108,7 @@ class Box(AbstractCollider):
 
     def __init__(self, center, half_extents, inside: bool = False, *, contact=None, **kwargs):
         self.center = _point(center, "Box.center")
-        self.half_extents = _point(half_extents, "Box.half_extents", self.center.shape[0])
-        check_positive(self.half_extents, "Box.half_extents")
+        self.half_extents = _point(half_extents, "Box.half_extents", self.center.shape[0], sign="positive")
         self.inside = bool(inside)
         self.contact = _contact("Box", contact, kwargs)
 

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._numerics import safe_norm
-from .._validation import as_float, as_index, check_index_range, check_nonnegative, check_scalar_or
+from .._validation import as_float, as_index, check_index_range, check_scalar_or
 from .base import AbstractDissipation, AbstractPotential, wrap_fn
 
 
@@ -24,8 +24,7 @@ class Distance(eqx.Module):
     r: Float[Array, ""]
 
     def __init__(self, r):
-        r = as_float(r, "Distance.r")
-        check_nonnegative(r, "Distance.r")
+        r = as_float(r, "Distance.r", sign="nonnegative")
         self.r = r
 
     def __call__(self, xs):
@@ -64,12 +63,10 @@ class Constraint(AbstractPotential, AbstractDissipation):
         indices = as_index(indices, "Constraint.indices")
         if indices.ndim not in (1, 2) or indices.shape[-1] == 0:
             raise ValueError(f"Constraint.indices: expected shape (k,) or (M, k), got shape {indices.shape}")
-        check_index_range(indices, None, "Constraint.indices")
         self.indices = indices
         shape = indices.shape[:-1]
         for name, value in (("stiffness", stiffness), ("damping", damping)):
-            a = check_scalar_or(as_float(value, f"Constraint.{name}"), shape, f"Constraint.{name}", "one per constraint")
-            check_nonnegative(a, f"Constraint.{name}")
+            a = check_scalar_or(as_float(value, f"Constraint.{name}", sign="nonnegative"), shape, f"Constraint.{name}", "one per constraint")
             setattr(self, name, a)
 
     def check(self, x):

@@ -1,7 +1,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._validation import as_float, check_nonnegative
+from .._validation import as_float
 from .base import AbstractDissipation
 
 
@@ -17,10 +17,9 @@ class Drag(AbstractDissipation):
     k: Float[Array, "*N"]
 
     def __init__(self, k):
-        k = as_float(k, "Drag.k")
+        k = as_float(k, "Drag.k", sign="nonnegative")
         if k.ndim > 1:
             raise ValueError(f"Drag.k: expected a scalar or shape (N,), got shape {k.shape}")
-        check_nonnegative(k, "Drag.k")
         self.k = k
 
     def check(self, x):

@@ -1,7 +1,7 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._validation import as_float, check_finite
+from .._validation import as_float
 from .base import AbstractPotential
 
 
@@ -20,7 +20,6 @@ class Gravity(AbstractPotential):
         g = as_float(g, "Gravity.g")
         if g.ndim != 1 or not 1 <= g.shape[0] <= 3:
             raise ValueError(f"Gravity.g: expected a vector of shape (d,) with d in 1..3, got shape {g.shape}")
-        check_finite(g, "Gravity.g")
         self.g = g
 
     def check(self, x):

@@ -2,7 +2,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._numerics import safe_norm, safe_unit
-from .._validation import as_float, as_index, check_index_range, check_nonnegative, check_scalar_or
+from .._validation import as_float, as_index, check_index_range, check_scalar_or
 from .base import AbstractDissipation, AbstractPotential
 
 
@@ -35,11 +35,9 @@ class Springs(AbstractPotential, AbstractDissipation):
         pairs = as_index(pairs, "Springs.pairs")
         if pairs.ndim != 2 or pairs.shape[1] != 2:
             raise ValueError(f"Springs.pairs: expected shape (S, 2), got shape {pairs.shape}")
-        check_index_range(pairs, None, "Springs.pairs")
         s = pairs.shape[0]
         for name, value in (("stiffness", stiffness), ("damping", damping), ("rest_length", rest_length)):
-            a = check_scalar_or(as_float(value, f"Springs.{name}"), (s,), f"Springs.{name}", "one per spring")
-            check_nonnegative(a, f"Springs.{name}")
+            a = check_scalar_or(as_float(value, f"Springs.{name}", sign="nonnegative"), (s,), f"Springs.{name}", "one per spring")
             setattr(self, name, a)
         self.pairs = pairs
 

@@ -3,7 +3,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._validation import as_float, check_positive
+from .._validation import as_float
 from .base import AbstractPartitionedSolver
 
 
@@ -40,8 +40,8 @@ class HardContactEuler(AbstractPartitionedSolver):
     velocity_tol: jax.Array = eqx.field(default=1e-2, converter=lambda a: jnp.asarray(a))
 
     def __check_init__(self):
-        check_positive(as_float(self.distance_tol, "HardContactEuler.distance_tol"), "HardContactEuler.distance_tol")
-        check_positive(as_float(self.velocity_tol, "HardContactEuler.velocity_tol"), "HardContactEuler.velocity_tol")
+        as_float(self.distance_tol, "HardContactEuler.distance_tol", sign="positive")
+        as_float(self.velocity_tol, "HardContactEuler.velocity_tol", sign="positive")
 
     def order(self, terms):
         return 1
