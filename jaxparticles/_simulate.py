@@ -109,7 +109,7 @@ def simulate(
     y0 = (x0, particles.v)
     args = (particles.m, particles.free)
     terms = _terms(system, solver, particles)
-    saveat = _saveat(saveat, t0, t1)
+    saveat = _saveat(saveat, t0, t1, x0.dtype)
     if max_steps is None:
         max_steps = _default_max_steps(fixed, t0, t1, dt)
 
@@ -146,13 +146,14 @@ def _terms(system, solver, particles):
     return diffrax.ODETerm(system.vector_field)
 
 
-def _saveat(saveat, t0, t1):
+def _saveat(saveat, t0, t1, dtype):
     if saveat is None:
         return diffrax.SaveAt(t1=True)
     if isinstance(saveat, diffrax.SaveAt):
         return saveat
     raw, t0_, t1_ = concrete(saveat), concrete(t0), concrete(t1)
-    ts = as_float(saveat, "simulate: saveat")
+    # In the state's dtype: float32 save times in a float64 solve cost the gradient ~1e-4.
+    ts = as_float(saveat, "simulate: saveat").astype(dtype)
     if ts.ndim != 1 or ts.shape[0] == 0:
         raise ValueError(f"simulate: saveat must be a 1-D array of times or a diffrax.SaveAt, got shape {ts.shape}")
     if raw is not None and t0_ is not None and t1_ is not None:

@@ -68,7 +68,7 @@ def simulate_exact(
     if root_finder is None:  # as tight as the dtype allows
         tol = 1e-10 if x0.dtype == jnp.float64 else 1e-5
         root_finder = optx.Newton(rtol=tol, atol=tol)
-    ts = _saveat(jnp.asarray([t1]) if saveat is None else saveat, t0, t1).subs.ts
+    ts = _saveat(jnp.asarray([t1]) if saveat is None else saveat, t0, t1, x0.dtype).subs.ts
     free = particles.free
     args = (particles.m, free)
     term = diffrax.ODETerm(System(forces=system.forces).vector_field)
