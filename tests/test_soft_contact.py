@@ -134,8 +134,8 @@ def test_coulomb_friction_on_inclined_plane(x64, angle_deg, mu):
 
 
 def _bounce_loss(theta, x0y):
-    stiffness, damping, friction, vx = theta
-    plane = jp.Plane(jnp.zeros(2), _up(2), stiffness=stiffness, damping=damping, mu=friction)
+    stiffness, damping, mu, friction, vx = theta
+    plane = jp.Plane(jnp.zeros(2), _up(2), stiffness=stiffness, damping=damping, mu=mu, friction=friction)
     p = jp.Particles(jnp.array([[0.0, x0y]]), jnp.array([[vx, -1.0]]), m=1.0)
     traj = jp.simulate(jp.System([jp.Gravity(_down(2))], colliders=[plane]), p, t1=0.3, dt=1e-4,
                        solver=jp.VelocityVerlet(), saveat=jnp.array([0.1, 0.2, 0.3]))
@@ -144,7 +144,7 @@ def _bounce_loss(theta, x0y):
 
 @pytest.mark.parametrize("x0y", [0.05, 0.0, -0.02], ids=["falling", "exactly_touching", "deeply_penetrating"])
 def test_soft_contact_gradients_match_finite_differences(x64, x0y):
-    theta = jnp.array([3e3, 20.0, 0.3, 0.8])   # stiffness, damping, mu, initial horizontal speed
+    theta = jnp.array([3e3, 20.0, 0.3, 0.2, 0.8])   # stiffness, damping, mu, k_f, initial horizontal speed
     f = jax.jit(lambda t: _bounce_loss(t, x0y))
     grad = jax.grad(f)(theta)
     assert np.all(np.isfinite(grad))
