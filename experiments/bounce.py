@@ -19,6 +19,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxparticles as jp  # noqa: E402
+from _plotting import save, subplots  # noqa: E402
 
 G, H, KR, M = 9.81, 1.0, 0.7, 1.0
 
@@ -73,20 +74,12 @@ def main():
 
 
 def plot(ts, series, out):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = subplots(figsize=(9, 4))
     for (name, y), style in zip(series.items(), ["C0-", "C1--", "k:"]):
         ax.plot(ts, y, style, label=name, lw=1.2)
     ax.set(xlabel="t (s)", ylabel="height (m)", title=f"ball dropped from {H} m, restitution {KR}")
     ax.legend()
-    fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "bounce.png", dpi=110)
-    print(f"plot saved to {out / 'bounce.png'}")
+    save(fig, out, "bounce.png")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 import optimistix as optx  # noqa: E402
 
 import jaxparticles as jp  # noqa: E402
+from _plotting import save, subplots  # noqa: E402
 
 NEWTON = dict(root_finder=optx.Newton(rtol=1e-13, atol=1e-13))
 SOLVERS = [  # name, solver, theoretical order, coarsest dt
@@ -64,20 +65,12 @@ def main():
 
 
 def plot(rows, out):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 6))
+    fig, ax = subplots(figsize=(8, 6))
     for name, order, slope, dts, errs in rows:
         ax.loglog(dts, errs, "o-", label=f"{name} (p={order}, measured {slope:.2f})")
     ax.set(xlabel="dt (s)", ylabel="max error at t = 1 s", title="convergence order, float64")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "convergence_order.png", dpi=110)
-    print(f"plot saved to {out / 'convergence_order.png'}")
+    save(fig, out, "convergence_order.png")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxparticles as jp  # noqa: E402
+from _plotting import save, subplots  # noqa: E402
 
 SOLVERS = [
     ("diffrax.Euler", diffrax.Euler(), "explicit, order 1"),
@@ -60,22 +61,14 @@ def main():
 
 
 def plot(ts, curves, out):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(13, 4.5))
+    fig, ax = subplots(1, 2, figsize=(13, 4.5))
     for name, err in curves:
         ax[0].plot(ts, err, label=name, lw=0.8)
         ax[1].semilogy(ts, np.abs(err) + 1e-17, label=name, lw=0.8)
     ax[0].set(xlabel="t (s)", ylabel="(E - E0) / max KE", title="energy error", ylim=(-0.2, 0.5))
     ax[1].set(xlabel="t (s)", ylabel="|E - E0| / max KE", title="energy error (log)")
     ax[0].legend(fontsize=8)
-    fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "energy_behaviour.png", dpi=110)
-    print(f"plot saved to {out / 'energy_behaviour.png'}")
+    save(fig, out, "energy_behaviour.png")
 
 
 if __name__ == "__main__":

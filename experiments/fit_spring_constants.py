@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 
 import jaxparticles as jp
+from _plotting import save, subplots
 
 
 def make_problem(n, stiffness, damping):
@@ -102,18 +103,10 @@ def main(argv=None):
 
 
 def plot(args, history, ts, observed, fitted, initial):
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install -e '.[viz]'): no plot saved")
-        return
     import numpy as np
 
     h = np.asarray(history)
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    fig, ax = subplots(1, 3, figsize=(15, 4))
     ax[0].semilogy(h[:, 0])
     ax[0].set(xlabel="iteration", ylabel="relative squared position error", title="loss")
     ax[1].plot(h[:, 1] / args.true_stiffness, label="stiffness / true")
@@ -125,11 +118,7 @@ def plot(args, history, ts, observed, fitted, initial):
         ax[2].plot(traj[:, -1, 0], traj[:, -1, 1], style, label=label)
     ax[2].set(xlabel="x (m)", ylabel="y (m)", title="free end of the rope", aspect="equal")
     ax[2].legend()
-    fig.tight_layout()
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "fit_spring_constants.png"
-    fig.savefig(path, dpi=110)
-    print(f"plot saved to {path}")
+    save(fig, args.out, "fit_spring_constants.png")
 
 
 if __name__ == "__main__":

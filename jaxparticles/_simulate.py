@@ -13,7 +13,7 @@ from ._particles import Particles
 from ._solver.base import AbstractPartitionedSolver
 from ._solver.hard_contact import HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler
-from ._system import System
+from ._system import System, is_velocity_dependent
 from ._trajectory import Trajectory
 from ._validation import as_float, concrete
 
@@ -131,7 +131,7 @@ def _terms(system, solver, particles):
         if len(structure) != 2:
             raise ValueError(f"simulate: solver {type(solver).__name__} expects {len(structure)} terms; a particle system has one (or a position/velocity pair)")
         if system.velocity_dependent:
-            names = sorted({type(f).__name__ for f in system.forces + system.colliders if System(forces=(f,)).velocity_dependent})
+            names = sorted({type(f).__name__ for f in system.forces + system.colliders if is_velocity_dependent(f)})
             raise ValueError(
                 f"simulate: {type(solver).__name__} updates velocities from positions alone, so it "
                 f"would silently drop the velocity-dependent forces of this system ({', '.join(names)}: "

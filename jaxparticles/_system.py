@@ -10,6 +10,12 @@ from ._forces.field import ForceField
 from ._particles import Particles
 
 
+def is_velocity_dependent(force: AbstractForce) -> bool:
+    """Whether `force` may depend on velocity: dissipations and direct forces (but a
+    `ForceField`, which is `fn(x, t)`)."""
+    return isinstance(force, (AbstractDissipation, AbstractDirectForce)) and not isinstance(force, ForceField)
+
+
 class System(eqx.Module):
     r"""The forces (and colliders) acting on a set of particles.
 
@@ -68,10 +74,7 @@ class System(eqx.Module):
 
         A solver that updates velocities without seeing them (`diffrax.SemiImplicitEuler`)
         would silently drop such a force."""
-        return any(
-            isinstance(f, (AbstractDissipation, AbstractDirectForce)) and not isinstance(f, ForceField)
-            for f in self._all
-        )
+        return any(is_velocity_dependent(f) for f in self._all)
 
     def check(self, p: Particles) -> Float[Array, "N d"]:
         """Check every force against `p` (index ranges, dimensions); see `AbstractForce.check`.
