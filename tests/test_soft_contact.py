@@ -174,3 +174,14 @@ def test_collider_dimension_must_match_particles():
     system = jp.System([], colliders=[jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]))])
     with pytest.raises(ValueError, match="Plane"):
         system.force(jp.Particles(jnp.zeros((2, 2))))
+
+
+def test_several_colliders_at_once(x64):
+    # Pressed into the corner of a floor and a wall by gravity and a horizontal push F, a
+    # particle rests at depth m g / k_floor in the floor and F / k_wall in the wall.
+    m, F = 2.0, 3.0
+    floor = jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]), stiffness=2e4, damping=40.0)
+    wall = jp.Plane(jnp.zeros(3), jnp.array([1.0, 0.0, 0.0]), stiffness=5e3, damping=40.0)
+    system = jp.System([jp.Gravity(_down(3)), jp.ForceField(lambda x, t: jnp.array([-F, 0.0, 0.0]))], colliders=[floor, wall])
+    traj = jp.simulate(system, jp.Particles(jnp.array([[0.01, 0.0, 0.01]]), m=m), t1=3.0, dt=2e-4, solver=jp.VelocityVerlet())
+    np.testing.assert_allclose(traj.x[-1, 0], [-F / 5e3, 0.0, -m * G / 2e4], atol=1e-9)
