@@ -185,3 +185,17 @@ def test_several_colliders_at_once(x64):
     system = jp.System([jp.Gravity(_down(3)), jp.ForceField(lambda x, t: jnp.array([-F, 0.0, 0.0]))], colliders=[floor, wall])
     traj = jp.simulate(system, jp.Particles(jnp.array([[0.01, 0.0, 0.01]]), m=m), t1=3.0, dt=2e-4, solver=jp.VelocityVerlet())
     np.testing.assert_allclose(traj.x[-1, 0], [-F / 5e3, 0.0, -m * G / 2e4], atol=1e-9)
+
+
+def test_contact_models_in_float32():
+    # The default dtype: each model reproduces its closed form to float32 accuracy.
+    k, m = 2e4, 2.0
+    plane = jp.Plane(jnp.zeros(2), _up(2), stiffness=k, damping=jp.damping_for_restitution(0.2, k, m), restitution=0.7)
+    system = jp.System([jp.Gravity(_down(2))], colliders=[plane])
+    soft = jp.simulate(system, jp.Particles(jnp.array([[0.0, 0.01]]), m=m), t1=3.0, dt=2e-4, solver=jp.VelocityVerlet())
+    assert soft.x.dtype == jnp.float32
+    np.testing.assert_allclose(soft.x[-1, 0, 1], -m * G / k, rtol=1e-3)
+    hard = jp.simulate(system, jp.Particles(jnp.array([[0.0, 0.0]]), m=m), t1=3.0, dt=1e-3, solver=jp.HardContactEuler())
+    np.testing.assert_array_equal(hard.x[-1, 0], [0.0, 0.0])
+    exact = jp.simulate_exact(system, jp.Particles(jnp.array([[0.0, 1.0]]), m=m), t1=1.2, dt=1e-3)
+    np.testing.assert_allclose(exact.impacts[:2], [np.sqrt(2 / G), np.sqrt(2 / G) * (1 + 2 * 0.7)], rtol=1e-5)
