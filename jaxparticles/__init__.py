@@ -12,6 +12,7 @@ from ._colliders.base import (
     restitution_for_damping as restitution_for_damping,
 )
 from ._colliders.shapes import Box as Box, Plane as Plane, SDF as SDF, Sphere as Sphere
+from ._fit import FitResult as FitResult, fit as fit, squared_error as squared_error, trainable as trainable
 from ._forces.base import (
     AbstractDirectForce as AbstractDirectForce,
     AbstractDissipation as AbstractDissipation,

@@ -1,0 +1,81 @@
+"""Fitting helpers: recover known parameters; only the chosen leaves change; batched losses."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import jaxparticles as jp
+
+TS = np.linspace(0.02, 1.0, 50)
+
+
+def _rope_fit(observed, p, true, steps=30):
+    where = lambda s: (s.forces[1].stiffness, s.forces[1].damping, s.forces[2].k)
+    start = eqx.tree_at(where, true, (jnp.array(150.0), jnp.array(1.2), jnp.array(0.05)))
+    ts = jnp.asarray(TS)
+    loss = lambda s: jp.squared_error(jp.simulate(s, p, t1=1.0, dt=2e-3, saveat=ts).x, observed)
+    return jp.fit(loss, start, where, steps=steps), start
+
+
+def test_recovers_stiffness_damping_and_drag_from_noiseless_data(x64):
+    p, true = jp.scenes.rope(n=6, stiffness=300.0, damping=0.5, drag=0.2)
+    observed = jp.simulate(true, p, t1=1.0, dt=2e-3, saveat=jnp.asarray(TS)).x
+    result, start = _rope_fit(observed, p, true)
+    fitted = result.model
+    np.testing.assert_allclose([fitted.forces[1].stiffness, fitted.forces[1].damping, fitted.forces[2].k],
+                               [300.0, 0.5, 0.2], rtol=1e-3)
+    assert result.losses.shape == (30,) and result.losses[-1] < 1e-3 * result.losses[0]
+    # Only the chosen leaves changed: the pairs, rest lengths and gravity are the start's.
+    np.testing.assert_array_equal(fitted.forces[1].pairs, start.forces[1].pairs)
+    np.testing.assert_array_equal(fitted.forces[1].rest_length, start.forces[1].rest_length)
+    np.testing.assert_array_equal(fitted.forces[0].g, start.forces[0].g)
+    # and the history starts at the initial guess
+    np.testing.assert_allclose(result.history.forces[1].stiffness[0], 150.0)
+
+
+def test_noisy_observations_give_a_bounded_error(x64):
+    # 1 mm Gaussian noise on 50 snapshots of 5 free particles: stiffness within 1%, drag within 5%.
+    p, true = jp.scenes.rope(n=6, stiffness=300.0, damping=0.5, drag=0.2)
+    clean = jp.simulate(true, p, t1=1.0, dt=2e-3, saveat=jnp.asarray(TS)).x
+    noisy = clean + 1e-3 * jax.random.normal(jax.random.key(0), clean.shape)
+    fitted = _rope_fit(noisy, p, true)[0].model
+    np.testing.assert_allclose(fitted.forces[1].stiffness, 300.0, rtol=1e-2)
+    np.testing.assert_allclose(fitted.forces[2].k, 0.2, rtol=5e-2)
+
+
+def test_recovers_mass_and_gravity(x64):
+    # Masses of a two-body spring (stiffness known) and gravity of a projectile with known drag,
+    # training leaves of a (system, particles) model.
+    ts = jnp.linspace(0.05, 1.0, 20)
+    pairs = jnp.array([[0, 1]])
+    system = jp.System([jp.Gravity(jnp.array([0.0, -9.81])), jp.Drag(0.3), jp.Springs(pairs, 40.0, 0.2, 0.5)])
+    true_p = jp.Particles(jnp.array([[0.0, 0.0], [0.7, 0.1]]), jnp.array([[0.0, 1.0], [0.5, 0.0]]), jnp.array([0.8, 1.7]))
+    observed = jp.simulate(system, true_p, t1=1.0, dt=1e-3, saveat=ts, solver=jp.VelocityVerlet()).x
+    where = lambda model: (model[0].forces[0].g, model[1].m)
+    start = (eqx.tree_at(lambda s: s.forces[0].g, system, jnp.array([0.0, -5.0])),
+             jp.Particles(true_p.x, true_p.v, jnp.array([1.0, 1.0])))
+    loss = lambda model: jp.squared_error(
+        jp.simulate(model[0], model[1], t1=1.0, dt=1e-3, saveat=ts, solver=jp.VelocityVerlet()).x, observed)
+    # g has a negative component, so this fit trains the raw values (positive=False)
+    result = jp.fit(loss, start, where, optimizer=optax.lbfgs(), steps=40, positive=False)
+    np.testing.assert_allclose(result.model[1].m, [0.8, 1.7], rtol=1e-3)
+    np.testing.assert_allclose(result.model[0].forces[0].g, [0.0, -9.81], rtol=1e-3, atol=1e-6)
+
+
+def test_batched_loss_is_the_mean_of_per_trajectory_losses():
+    p, system = jp.scenes.rope(n=4)
+    v0s = jnp.stack([p.v.at[-1, 1].set(s) for s in (-1.0, 0.0, 2.0)])
+    ts = jnp.linspace(0.1, 0.5, 5)
+    observed = jnp.zeros((5,) + p.x.shape)
+
+    def one(v0):
+        traj = jp.simulate(system, jp.Particles(p.x, v0, p.m, p.pinned), t1=0.5, dt=1e-3, saveat=ts)
+        return jp.squared_error(traj.x, observed, mask=~p.pinned)
+
+    batched = jnp.mean(jax.vmap(one)(v0s))
+    np.testing.assert_allclose(batched, np.mean([one(v) for v in v0s]), rtol=1e-6)
+    # the mask leaves the pinned particle out: the mean is over the 3 free particles only
+    traj = jp.simulate(system, jp.Particles(p.x, v0s[0], p.m, p.pinned), t1=0.5, dt=1e-3, saveat=ts)
+    np.testing.assert_allclose(one(v0s[0]), np.mean(np.sum(np.asarray(traj.x[:, 1:]) ** 2, -1)), rtol=1e-6)
