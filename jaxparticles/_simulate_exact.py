@@ -8,7 +8,7 @@ import optimistix as optx
 
 from ._colliders.base import AbstractCollider
 from ._particles import Particles
-from ._simulate import _saveat
+from ._simulate import _error_if_kept, _saveat
 from ._system import System
 from ._trajectory import Trajectory
 from ._validation import concrete
@@ -111,18 +111,23 @@ def simulate_exact(
             ve = ve.at[i].set(jnp.where(hit, ve[i] - (1.0 + col.contact.restitution) * vn * nrm, ve[i]))
         failed = ~done & ~impact & (sol.result != diffrax.RESULTS.successful)
         new_done = done | ~impact
-        return (jnp.where(done, t, t_stop), xe, ve, xs, vs, new_done), (jnp.where(impact, t_stop, jnp.inf), failed)
+        return (jnp.where(done, t, t_stop), xe, ve, xs, vs, new_done), (jnp.where(impact, t_stop, jnp.inf), failed, sol.result)
 
     xs0 = jnp.full((ts.shape[0],) + x0.shape, jnp.inf, dtype)
     init = (jnp.asarray(t0, dtype), x0, particles.v, xs0, xs0, jnp.asarray(False))
-    (t_last, _, _, xs, vs, done), (impacts, failed) = jax.lax.scan(segment, init, None, length=int(max_impacts))
-    result = jnp.where(jnp.any(failed), diffrax.RESULTS.internal_error._value, 0)
-    traj = Trajectory(ts=ts, x=xs, v=vs, result=diffrax.RESULTS.successful, num_steps=jnp.sum(jnp.isfinite(impacts)), impacts=impacts)
+    (_, _, _, xs, vs, done), (impacts, failed, seg_results) = jax.lax.scan(segment, init, None, length=int(max_impacts))
+    # Too many impacts reads as an exhausted step budget; a failed segment keeps its own result.
+    result = diffrax.RESULTS.where(done, diffrax.RESULTS.successful, diffrax.RESULTS.max_steps_reached)
+    first_failure = jax.tree_util.tree_map(lambda a: a[jnp.argmax(failed)], seg_results)
+    result = diffrax.RESULTS.where(jnp.any(failed), first_failure, result)
+    traj = Trajectory(ts=ts, x=xs, v=vs, result=result, num_steps=jnp.sum(jnp.isfinite(impacts)), impacts=impacts)
     if throw:
-        x = eqx.error_if(traj.x, ~done, f"jaxparticles.simulate_exact: more than max_impacts={int(max_impacts)} impacts "
-                         "before t1; raise max_impacts, or use the soft model or HardContactEuler for resting contact")
-        x = eqx.error_if(x, jnp.any(failed), "jaxparticles.simulate_exact: a segment between impacts failed "
-                         "(step budget or solver error); loosen the tolerances or shorten t1")
+        msgs = (
+            f"jaxparticles.simulate_exact: more than max_impacts={int(max_impacts)} impacts before t1; raise "
+            "max_impacts, or use the soft model or HardContactEuler for resting contact",
+            "jaxparticles.simulate_exact: a segment between impacts failed (step budget or solver error); "
+            "loosen the tolerances or shorten t1; throw=False returns the failure in Trajectory.result",
+        )
+        x = _error_if_kept(traj.x, ~done | jnp.any(failed), jnp.where(jnp.any(failed), 1, 0), msgs)
         traj = eqx.tree_at(lambda tr: tr.x, traj, x)
-    del result
     return traj

@@ -1,5 +1,6 @@
 """Exact, event-located impacts: impact times, apex heights and their derivatives in closed form."""
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,6 +64,10 @@ def test_exact_gradients_match_finite_differences(x64):
 def test_more_impacts_than_allowed_is_an_error():
     with pytest.raises(Exception, match="max_impacts"):
         _run(jnp.array(1.0), jnp.array(0.7), jnp.array(G), t1=3.0, max_impacts=2)
+    # errors as values: the trajectory stops at the last impact and says so
+    traj = _run(jnp.array(1.0), jnp.array(0.7), jnp.array(G), t1=3.0, max_impacts=2, throw=False)
+    assert traj.result == diffrax.RESULTS.max_steps_reached
+    assert int(traj.num_steps) == 2
 
 
 def test_exact_model_needs_colliders():
