@@ -16,7 +16,6 @@ import sys
 import time
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import optax
 
@@ -49,41 +48,29 @@ def main(argv=None):
     p, true_system = make_problem(args.particles, args.true_stiffness, args.true_damping)
     observed = jp.simulate(true_system, p, t1=args.t1, dt=args.dt, saveat=ts).x
 
-    # Train log-parameters: positivity by construction, and steps relative to the size.
-    def with_params(log_params):
-        k, c = jnp.exp(log_params)
-        return eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), true_system, (k, c))
+    # The library's fit loop: log-space parameters (positive by construction, steps relative to
+    # their size) and L-BFGS with a zoom line search, which resolves the weakly identified
+    # damping far sooner than a first-order method.
+    where = lambda s: (s.forces[1].stiffness, s.forces[1].damping)
+    guess = eqx.tree_at(where, true_system, (jnp.asarray(args.init_stiffness), jnp.asarray(args.init_damping)))
+    scale = jnp.mean(jnp.sum(observed**2, axis=-1))
 
-    @jax.jit
-    def loss_fn(log_params):
-        traj = jp.simulate(with_params(log_params), p, t1=args.t1, dt=args.dt, saveat=ts)
-        return jnp.mean(jnp.sum((traj.x - observed) ** 2, axis=-1)) / jnp.mean(jnp.sum(observed**2, axis=-1))
+    def loss_fn(system):
+        traj = jp.simulate(system, p, t1=args.t1, dt=args.dt, saveat=ts)
+        return jp.squared_error(traj.x, observed) / scale
 
-    # L-BFGS with a zoom line search: the loss is smooth and deterministic, and a quasi-Newton
-    # step resolves the weakly identified damping far sooner than a first-order method.
     opt = optax.lbfgs() if args.optimizer == "lbfgs" else optax.adam(args.lr)
-    value_and_grad = optax.value_and_grad_from_state(loss_fn)
-
-    @jax.jit
-    def step(log_params, state):
-        loss, grad = value_and_grad(log_params, state=state)
-        updates, state = opt.update(grad, state, log_params, value=loss, grad=grad, value_fn=loss_fn)
-        return optax.apply_updates(log_params, updates), state, loss
-
-    log_params = jnp.log(jnp.array([args.init_stiffness, args.init_damping]))
-    state = opt.init(log_params)
-    history = []
     start = time.perf_counter()
-    print(f"{'iter':>5} {'loss':>12} {'stiffness':>11} {'damping':>9}")
-    for i in range(args.iterations):
-        k, c = map(float, jnp.exp(log_params))
-        log_params, state, loss = step(log_params, state)
-        history.append((float(loss), k, c))
-        if i % max(1, args.iterations // 20) == 0 or i == args.iterations - 1:
-            print(f"{i:5d} {float(loss):12.4e} {k:11.4f} {c:9.5f}")
+    result = jp.fit(loss_fn, guess, where, opt, steps=args.iterations)
     elapsed = time.perf_counter() - start
-    k, c = map(float, jnp.exp(log_params))
-    final_loss = float(loss_fn(log_params))
+    ks, cs = (jnp.asarray(a) for a in where(result.history))
+    history = list(zip(map(float, result.losses), map(float, ks), map(float, cs)))
+    print(f"{'iter':>5} {'loss':>12} {'stiffness':>11} {'damping':>9}")
+    for i, (loss, k, c) in enumerate(history):
+        if i % max(1, args.iterations // 20) == 0 or i == args.iterations - 1:
+            print(f"{i:5d} {loss:12.4e} {k:11.4f} {c:9.5f}")
+    k, c = map(float, where(result.model))
+    final_loss = float(loss_fn(result.model))
     errors = {"stiffness": abs(k / args.true_stiffness - 1), "damping": abs(c / args.true_damping - 1)}
 
     print(f"\nfit in {elapsed:.1f} s ({args.iterations} iterations), final loss {final_loss:.3e}")
@@ -91,8 +78,8 @@ def main(argv=None):
     print(f"{'stiffness':<12}{args.true_stiffness:>10.4g}{args.init_stiffness:>10.4g}{k:>12.6g}{errors['stiffness']:>12.2e}")
     print(f"{'damping':<12}{args.true_damping:>10.4g}{args.init_damping:>10.4g}{c:>12.6g}{errors['damping']:>12.2e}")
 
-    plot(args, history, ts, observed, jp.simulate(with_params(log_params), p, t1=args.t1, dt=args.dt, saveat=ts).x,
-         jp.simulate(with_params(jnp.log(jnp.array([args.init_stiffness, args.init_damping]))), p, t1=args.t1, dt=args.dt, saveat=ts).x)
+    motion = lambda system: jp.simulate(system, p, t1=args.t1, dt=args.dt, saveat=ts).x
+    plot(args, history, ts, observed, motion(result.model), motion(guess))
 
     missed = [name for name, e in errors.items() if e > args.tolerance]
     if missed:

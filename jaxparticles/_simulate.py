@@ -98,14 +98,12 @@ def simulate(
     if dt_ is not None and not float(dt_) > 0:
         raise ValueError(f"simulate: dt must be > 0, got {float(dt_)}")
 
+    x0 = system.check(particles)
     if isinstance(solver, HardContactEuler):
         # The lecture's hard model replaces the colliders' soft forces by velocity resets.
         if solver.colliders is None:
             solver = HardContactEuler(system.colliders, solver.distance_tol, solver.velocity_tol)
-        x0 = system.check(particles)
         system = System(forces=system.forces)
-    else:
-        x0 = system.check(particles)
     y0 = (x0, particles.v)
     args = (particles.m, particles.free)
     terms = _terms(system, solver, particles)
