@@ -1,12 +1,20 @@
-"""The main job: recover a rope's spring stiffness and damping from its observed motion.
+"""The main job: recover a cloth's per-material spring stiffness and damping from noisy motion.
 
-A rope of particles, pinned at one end, is released horizontally under gravity with known
-spring stiffness and damping; its simulated positions are the observations. Starting from
-wrong guesses, both parameters are fitted by gradient descent (optax) through `jax.grad` of
-`jaxparticles.simulate`. Prints true vs fitted values and the loss per iteration, saves a plot,
-and exits non-zero if either parameter misses by more than 1%.
+A square cloth of 20 x 20 particles (400) hangs from its two top corners. It is sewn from three
+fabrics in vertical stripes, each with its own spring stiffness and damping (structural and
+shear springs). Released at rest length, it stretches under gravity, its free top edge sags
+between the pins, and its lower edge hits a soft ground. Its simulated positions plus Gaussian
+noise (2 mm) are the observations. From a wrong start (stiffness off by -40%/+50%, damping by
++50%/-40%) the six parameters are fitted with L-BFGS through `jax.grad` of `jp.simulate`
+(`jp.Observations`, `jp.trajectory_loss`, `jp.fit`); with `--per-spring` every spring gets its
+own stiffness (about 1500 parameters).
+
+Prints the loss curve, a table of true vs fitted values with relative errors, and the wall
+time; saves plots (loss, parameters over iterations, observed vs fitted motion) to
+experiments/out/. Exits non-zero if a material's stiffness misses by more than 2%.
 
     python experiments/fit_spring_constants.py            # the default problem
+    python experiments/fit_spring_constants.py --per-spring
     python experiments/fit_spring_constants.py --help
 """
 
@@ -15,96 +23,164 @@ import pathlib
 import sys
 import time
 
+import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
-import optax
+import numpy as np
 
 import jaxparticles as jp
 from _plotting import save, subplots
 
+MATERIALS = ("silk", "cotton", "denim")
+TRUE_STIFFNESS = (20.0, 40.0, 80.0)  # N/m
+TRUE_DAMPING = (0.05, 0.1, 0.2)  # N*s/m
+START_STIFFNESS = (0.6, 1.5, 0.6)  # factors of the truth: the wrong start
+START_DAMPING = (1.5, 0.6, 1.5)
 
-def make_problem(n, stiffness, damping):
-    p, system = jp.scenes.rope(n=n, length=1.0, mass=0.5, stiffness=stiffness, damping=damping)
-    return p, system
+
+def make_cloth(n, stiffness, damping, ground):
+    """The particles and a system whose forces are `(Gravity, Springs[silk], Springs[cotton],
+    Springs[denim])`: a spring belongs to the stripe (thirds along x) holding its midpoint."""
+    p, base = jp.scenes.cloth(nx=n, ny=n, size=1.0, mass=0.5, shear=True)
+    springs = base.forces[1]
+    pairs, rest = np.asarray(springs.pairs), np.asarray(springs.rest_length)
+    x = np.asarray(p.x)
+    mid = 0.5 * (x[pairs[:, 0], 0] + x[pairs[:, 1], 0])
+    material = np.digitize(mid, [1 / 3 + 1e-6, 2 / 3 + 1e-6])
+    forces = [base.forces[0]]
+    for k in range(len(MATERIALS)):
+        sel = material == k
+        forces.append(jp.Springs(pairs[sel], stiffness[k], damping[k], rest[sel]))
+    floor = jp.Plane(jnp.array([0.0, 0.0, -ground]), jnp.array([0.0, 0.0, 1.0]), stiffness=200.0, damping=0.02)
+    return p, jp.System(forces, colliders=[floor])
+
+
+def spring_params(system):
+    """The trained leaves: every material's stiffness, then every material's damping."""
+    springs = system.forces[1:]
+    return tuple(s.stiffness for s in springs) + tuple(s.damping for s in springs)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--particles", type=int, default=8)
-    ap.add_argument("--true-stiffness", type=float, default=250.0, help="N/m")
-    ap.add_argument("--true-damping", type=float, default=0.4, help="N*s/m")
-    ap.add_argument("--init-stiffness", type=float, default=120.0)
-    ap.add_argument("--init-damping", type=float, default=1.2)
-    ap.add_argument("--t1", type=float, default=1.0, help="observed time window, s")
-    ap.add_argument("--dt", type=float, default=2e-3)
-    ap.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs")
-    ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--lr", type=float, default=0.1, help="Adam's learning rate")
-    ap.add_argument("--tolerance", type=float, default=0.01, help="relative error that counts as a miss")
+    ap.add_argument("--n", type=int, default=20, help="particles per side (n*n in all)")
+    ap.add_argument("--noise", type=float, default=2e-3, help="observation noise, standard deviation (m)")
+    ap.add_argument("--t1", type=float, default=1.0, help="observed time window (s)")
+    ap.add_argument("--dt", type=float, default=1e-3, help="time step (s)")
+    ap.add_argument("--frames", type=int, default=40, help="observed frames in the window")
+    ap.add_argument("--ground", type=float, default=1.08, help="depth of the ground below the pins (m)")
+    ap.add_argument("--iterations", type=int, default=40, help="L-BFGS iterations")
+    ap.add_argument("--per-spring", action="store_true", help="then fit one stiffness per spring")
+    ap.add_argument("--spring-iterations", type=int, default=20, help="L-BFGS iterations of the per-spring stage")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tolerance", type=float, default=0.02, help="relative stiffness error that counts as a miss")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).parent / "out")
     args = ap.parse_args(argv)
+    wall = time.perf_counter()
 
-    ts = jnp.linspace(0.0, args.t1, 51)[1:]
-    p, true_system = make_problem(args.particles, args.true_stiffness, args.true_damping)
-    observed = jp.simulate(true_system, p, t1=args.t1, dt=args.dt, saveat=ts).x
+    p, true = make_cloth(args.n, TRUE_STIFFNESS, TRUE_DAMPING, args.ground)
+    start_k = [k * f for k, f in zip(TRUE_STIFFNESS, START_STIFFNESS)]
+    start_c = [c * f for c, f in zip(TRUE_DAMPING, START_DAMPING)]
+    _, guess = make_cloth(args.n, start_k, start_c, args.ground)
+    n_springs = sum(f.pairs.shape[0] for f in true.forces[1:])
 
-    # The library's fit loop: log-space parameters (positive by construction, steps relative to
-    # their size) and L-BFGS with a zoom line search, which resolves the weakly identified
-    # damping far sooner than a first-order method.
-    where = lambda s: (s.forces[1].stiffness, s.forces[1].damping)
-    guess = eqx.tree_at(where, true_system, (jnp.asarray(args.init_stiffness), jnp.asarray(args.init_damping)))
-    scale = jnp.mean(jnp.sum(observed**2, axis=-1))
+    n_steps = int(round(args.t1 / args.dt))
+    ts = jnp.linspace(0.0, args.t1, args.frames + 1)[1:]
+    # Every step a checkpoint: the state is small (n*n*6 floats), so the backward pass
+    # re-runs nothing (diffrax's default keeps O(sqrt(steps)) checkpoints and recomputes).
+    sim = dict(dt=args.dt, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=n_steps + 1))
+    clean = jp.simulate(true, p, t1=args.t1, saveat=ts, **sim).x
+    noisy = clean + args.noise * jax.random.normal(jax.random.key(args.seed), clean.shape, clean.dtype)
+    free = ~np.asarray(p.pinned)
+    observed = jp.Observations(ts, noisy, mask=free)
+    scale = float(jnp.mean(jnp.sum(noisy[:, free] ** 2, axis=-1)))
+    loss_fn = jp.trajectory_loss(observed, p, scale=scale, **sim)
+    floor = 3 * args.noise**2 / scale  # the loss of the true parameters, in expectation
 
-    def loss_fn(system):
-        traj = jp.simulate(system, p, t1=args.t1, dt=args.dt, saveat=ts)
-        return jp.squared_error(traj.x, observed) / scale
+    print(f"cloth: {p.n} particles ({int(free.sum())} free), {n_springs} springs in {len(MATERIALS)} materials, "
+          f"{n_steps} steps of {args.dt:g} s, {args.frames} frames observed with {args.noise * 1e3:g} mm noise")
+    fit_start = time.perf_counter()
+    result = jp.fit(loss_fn, guess, spring_params, steps=args.iterations, progress=True)
+    histories, losses1 = [], result.losses
+    if args.per_spring:
+        # Second stage: one stiffness leaf per spring, each starting from its material's fit
+        # (from the wrong start directly, ~1500 weakly coupled parameters stall L-BFGS).
+        per_spring = eqx.tree_at(lambda s: tuple(f.stiffness for f in s.forces[1:]), result.model,
+                                 tuple(jnp.full(f.pairs.shape[0], f.stiffness) for f in result.model.forces[1:]))
+        histories.append(result.history)
+        result = jp.fit(loss_fn, per_spring, spring_params, steps=args.spring_iterations, progress=True)
+        result = eqx.tree_at(lambda r: r.losses, result, jnp.concatenate([losses1, result.losses]))
+    fit_time = time.perf_counter() - fit_start
+    histories.append(result.history)
 
-    opt = optax.lbfgs() if args.optimizer == "lbfgs" else optax.adam(args.lr)
-    start = time.perf_counter()
-    result = jp.fit(loss_fn, guess, where, opt, steps=args.iterations)
-    elapsed = time.perf_counter() - start
-    ks, cs = (jnp.asarray(a) for a in where(result.history))
-    history = list(zip(map(float, result.losses), map(float, ks), map(float, cs)))
-    print(f"{'iter':>5} {'loss':>12} {'stiffness':>11} {'damping':>9}")
-    for i, (loss, k, c) in enumerate(history):
-        if i % max(1, args.iterations // 20) == 0 or i == args.iterations - 1:
-            print(f"{i:5d} {loss:12.4e} {k:11.4f} {c:9.5f}")
-    k, c = map(float, where(result.model))
+    losses = np.asarray(result.losses)
+    print(f"\n{'iter':>5} {'loss':>12}   (noise floor {floor:.3e})")
+    for i in sorted(set(range(0, len(losses), max(1, len(losses) // 10))) | {len(losses) - 1}):
+        print(f"{i:5d} {losses[i]:12.4e}")
     final_loss = float(loss_fn(result.model))
-    errors = {"stiffness": abs(k / args.true_stiffness - 1), "damping": abs(c / args.true_damping - 1)}
 
-    print(f"\nfit in {elapsed:.1f} s ({args.iterations} iterations), final loss {final_loss:.3e}")
-    print(f"{'parameter':<12}{'true':>10}{'initial':>10}{'fitted':>12}{'rel. error':>12}")
-    print(f"{'stiffness':<12}{args.true_stiffness:>10.4g}{args.init_stiffness:>10.4g}{k:>12.6g}{errors['stiffness']:>12.2e}")
-    print(f"{'damping':<12}{args.true_damping:>10.4g}{args.init_damping:>10.4g}{c:>12.6g}{errors['damping']:>12.2e}")
+    fitted = spring_params(result.model)
+    nm = len(MATERIALS)
+    print(f"\n{'material':<9}{'parameter':<17}{'true':>9}{'initial':>10}{'fitted':>11}{'rel. error':>12}")
+    stiffness_errors = []
+    for k, name in enumerate(MATERIALS):
+        ks = np.asarray(fitted[k])
+        if ks.ndim:  # per spring: the mean, and the spread of the per-spring errors
+            err = ks / TRUE_STIFFNESS[k] - 1
+            stiffness_errors.append(abs(float(np.mean(ks)) / TRUE_STIFFNESS[k] - 1))
+            print(f"{name:<9}{'stiffness (mean)':<17}{TRUE_STIFFNESS[k]:>9.4g}{start_k[k]:>10.4g}{np.mean(ks):>11.5g}"
+                  f"{stiffness_errors[-1]:>12.2e}   per spring: rms {np.sqrt(np.mean(err**2)):.2e}, max {np.max(np.abs(err)):.2e}")
+        else:
+            stiffness_errors.append(abs(float(ks) / TRUE_STIFFNESS[k] - 1))
+            print(f"{name:<9}{'stiffness (N/m)':<17}{TRUE_STIFFNESS[k]:>9.4g}{start_k[k]:>10.4g}{float(ks):>11.5g}{stiffness_errors[-1]:>12.2e}")
+        c = float(fitted[nm + k])
+        print(f"{'':<9}{'damping (N s/m)':<17}{TRUE_DAMPING[k]:>9.4g}{start_c[k]:>10.4g}{c:>11.5g}{abs(c / TRUE_DAMPING[k] - 1):>12.2e}")
+    wall = time.perf_counter() - wall
+    print(f"\nfit: {len(losses)} L-BFGS iterations in {fit_time:.1f} s (compilation included); "
+          f"final loss {final_loss:.4e} (noise floor {floor:.4e}); wall time {wall:.1f} s")
 
-    motion = lambda system: jp.simulate(system, p, t1=args.t1, dt=args.dt, saveat=ts).x
-    plot(args, history, ts, observed, motion(result.model), motion(guess))
+    motion = lambda system: jp.simulate(system, p, t1=args.t1, saveat=ts, **sim).x
+    plot(args, p, result.losses, histories, np.asarray(ts), np.asarray(noisy), np.asarray(motion(result.model)), np.asarray(motion(guess)))
 
-    missed = [name for name, e in errors.items() if e > args.tolerance]
+    missed = [name for name, e in zip(MATERIALS, stiffness_errors) if e > args.tolerance]
     if missed:
-        print(f"FAILED: {', '.join(missed)} missed by more than {args.tolerance:.0%}")
+        print(f"FAILED: the stiffness of {', '.join(missed)} missed by more than {args.tolerance:.0%}")
         return 1
-    print(f"OK: both parameters within {args.tolerance:.0%}")
+    print(f"OK: every material's stiffness within {args.tolerance:.0%}")
     return 0
 
 
-def plot(args, history, ts, observed, fitted, initial):
-    import numpy as np
-
-    h = np.asarray(history)
-    fig, ax = subplots(1, 3, figsize=(15, 4))
-    ax[0].semilogy(h[:, 0])
+def plot(args, p, losses, histories, ts, observed, fitted, initial):
+    nm = len(MATERIALS)
+    fig, ax = subplots(1, 4, figsize=(20, 4.2))
+    ax[0].semilogy(np.asarray(losses))
+    ax[0].axhline(3 * args.noise**2 / np.mean(np.sum(observed[:, ~np.asarray(p.pinned)] ** 2, -1)), color="k", lw=0.5, ls="--", label="noise floor")
     ax[0].set(xlabel="iteration", ylabel="relative squared position error", title="loss")
-    ax[1].plot(h[:, 1] / args.true_stiffness, label="stiffness / true")
-    ax[1].plot(h[:, 2] / args.true_damping, label="damping / true")
+    ax[0].legend()
+    for k, name in enumerate(MATERIALS):  # a per-spring stage shows its mean stiffness
+        ks = [np.asarray(spring_params(h)[k]) for h in histories]
+        ks = np.concatenate([a.mean(axis=1) if a.ndim > 1 else a for a in ks])
+        cs = np.concatenate([np.asarray(spring_params(h)[nm + k]) for h in histories])
+        ax[1].plot(ks / TRUE_STIFFNESS[k], f"C{k}-", label=f"{name} stiffness")
+        ax[1].plot(cs / TRUE_DAMPING[k], f"C{k}:", label=f"{name} damping")
     ax[1].axhline(1.0, color="k", lw=0.5)
     ax[1].set(xlabel="iteration", ylabel="fitted / true", title="parameters")
-    ax[1].legend()
-    for traj, style, label in ((observed, "k-", "observed"), (initial, "C1:", "initial guess"), (fitted, "C0--", "fitted")):
-        ax[2].plot(traj[:, -1, 0], traj[:, -1, 1], style, label=label)
-    ax[2].set(xlabel="x (m)", ylabel="y (m)", title="free end of the rope", aspect="equal")
-    ax[2].legend()
+    ax[1].legend(fontsize=7)
+    n = args.n
+    bottom_mid = (n - 1) * n + n // 2
+    for traj, style, label in ((observed, "k.", "observed (noisy)"), (initial, "C1:", "initial guess"), (fitted, "C0-", "fitted")):
+        ax[2].plot(ts, traj[:, bottom_mid, 2], style, ms=3, label=label)
+    ax[2].axhline(-args.ground, color="0.5", lw=2, label="ground")
+    ax[2].set(xlabel="t (s)", ylabel="z (m)", title="bottom-centre particle")
+    ax[2].legend(fontsize=7)
+    for frame, color in ((len(ts) // 4, "C2"), (len(ts) - 1, "C3")):
+        ax[3].plot(observed[frame, :, 0], observed[frame, :, 2], ".", color=color, ms=2, label=f"observed t={ts[frame]:.2f} s")
+        ax[3].plot(fitted[frame, :, 0], fitted[frame, :, 2], "x", color="k", ms=2)
+    ax[3].plot([], [], "kx", ms=3, label="fitted")
+    ax[3].axhline(-args.ground, color="0.5", lw=2)
+    ax[3].set(xlabel="x (m)", ylabel="z (m)", title="cloth, front view", aspect="equal")
+    ax[3].legend(fontsize=7)
     save(fig, args.out, "fit_spring_constants.png")
 
 

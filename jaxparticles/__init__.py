@@ -12,7 +12,13 @@ from ._colliders.base import (
     restitution_for_damping as restitution_for_damping,
 )
 from ._colliders.shapes import Box as Box, Plane as Plane, SDF as SDF, Sphere as Sphere
-from ._fit import FitResult as FitResult, fit as fit, squared_error as squared_error, trainable as trainable
+from ._fit import FitResult as FitResult, fit as fit, trainable as trainable
+from ._observations import (
+    Observations as Observations,
+    squared_error as squared_error,
+    trajectory_loss as trajectory_loss,
+)
+from ._progress import ProgressBar as ProgressBar
 from ._forces.base import (
     AbstractDirectForce as AbstractDirectForce,
     AbstractDissipation as AbstractDissipation,

@@ -13,6 +13,8 @@ import jax.tree_util as jtu
 import optax
 from jaxtyping import Array, Float
 
+from ._progress import ProgressBar
+
 
 def trainable(model, where: Callable) -> object:
     """A filter spec (a pytree of bools like `model`) that is `True` exactly at the leaves picked
@@ -27,17 +29,6 @@ def trainable(model, where: Callable) -> object:
     return eqx.tree_at(where, spec, (True,) * n if isinstance(picked, tuple) else True)
 
 
-def squared_error(predicted: Float[Array, "T N d"], observed: Float[Array, "T N d"], mask=None):
-    r"""Mean squared distance $\frac{1}{T N_\text{obs}} \sum_{t, i \in \text{obs}} |x_{ti} - y_{ti}|^2$
-    (m²) between predicted and observed positions (or velocities), over the particles with
-    `mask` `(N,)` true (default: all)."""
-    err = jnp.sum((predicted - observed) ** 2, axis=-1)  # (T, N)
-    if mask is None:
-        return jnp.mean(err)
-    w = jnp.asarray(mask, err.dtype)
-    return jnp.sum(err * w) / (err.shape[0] * jnp.sum(w))
-
-
 class FitResult(eqx.Module):
     """What `fit` returns: the fitted `model`, the `losses` `(steps,)` (the loss before each
     step), and `history`: the trained leaves before each step, stacked along a new first axis."""
@@ -48,7 +39,7 @@ class FitResult(eqx.Module):
 
 
 def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 100, *,
-        positive: bool = True, progress: bool = False) -> FitResult:
+        positive: bool = True, progress: bool | ProgressBar = False) -> FitResult:
     r"""Minimise `loss_fn(model)` over the leaves `where(model)` with an optax optimiser.
 
     **Arguments:**
@@ -61,7 +52,11 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     - `steps`: optimiser steps.
     - `positive`: train `log` of the leaves (stiffness, damping, masses are positive; steps are
         relative to their size). Default `True`.
-    - `progress`: print the loss every `steps // 10` steps.
+    - `progress`: `True` for a tqdm-style [`jaxparticles.ProgressBar`][] on stderr (steps done,
+        rate, time left, loss), or a `ProgressBar` of your own. Default `False`.
+
+    The loss may be NaN where a solve fails (see [`jaxparticles.trajectory_loss`][]): L-BFGS's
+    line search then shortens the step. The `losses` are those of the accepted iterates.
     """
     optimizer = optax.lbfgs() if optimizer is None else optimizer
     params, static = eqx.partition(model, trainable(model, where))
@@ -78,11 +73,14 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
 
     state = optimizer.init(theta)
     losses, history = [], []
+    bar = progress if isinstance(progress, ProgressBar) else (ProgressBar(steps) if progress else None)
     for i in range(steps):
         history.append(eqx.partition(to_model(theta), trainable(model, where))[0])
         theta, state, value = step(theta, state)
         losses.append(value)
-        if progress and (i % max(1, steps // 10) == 0 or i == steps - 1):
-            print(f"step {i:5d}  loss {float(value):.4e}")
+        if bar is not None:
+            bar.update(i + 1, float(value))
+    if bar is not None:
+        bar.close()
     stacked = jtu.tree_map(lambda *a: jnp.stack(a), *history)
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
