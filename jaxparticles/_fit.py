@@ -63,7 +63,11 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     to_model = (lambda th: eqx.combine(jtu.tree_map(jnp.exp, th), static)) if positive else (lambda th: eqx.combine(th, static))
     theta = jtu.tree_map(jnp.log, params) if positive else params
     objective = lambda th: loss_fn(to_model(th))
-    value_and_grad = optax.value_and_grad_from_state(objective)
+    state = optimizer.init(theta)
+    if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
+        value_and_grad = optax.value_and_grad_from_state(objective)
+    else:  # a first-order optimiser (Adam, SGD, ...)
+        value_and_grad = lambda th, state: jax.value_and_grad(objective)(th)
 
     @jax.jit
     def step(th, state):
@@ -71,7 +75,6 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         updates, state = optimizer.update(grad, state, th, value=value, grad=grad, value_fn=objective)
         return optax.apply_updates(th, updates), state, value
 
-    state = optimizer.init(theta)
     losses, history = [], []
     bar = progress if isinstance(progress, ProgressBar) else (ProgressBar(steps) if progress else None)
     for i in range(steps):
@@ -84,3 +87,10 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         bar.close()
     stacked = jtu.tree_map(lambda *a: jnp.stack(a), *history)
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
+
+
+def _stores_value(state) -> bool:
+    try:
+        return optax.tree.get(state, "value") is not None
+    except (KeyError, ValueError):
+        return False
