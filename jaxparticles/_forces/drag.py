@@ -23,8 +23,8 @@ class Drag(AbstractDissipation):
         self.k = k
 
     def check(self, x):
-        if self.k.ndim == 1 and self.k.shape[0] != x.shape[0]:
-            raise ValueError(f"Drag.k: has {self.k.shape[0]} coefficients but there are {x.shape[0]} particles")
+        if jnp.ndim(self.k) == 1 and jnp.shape(self.k)[0] != x.shape[0]:
+            raise ValueError(f"Drag.k: has {jnp.shape(self.k)[0]} coefficients but there are {x.shape[0]} particles")
         return x
 
     def dissipation(self, x, v, m, t):
