@@ -5,6 +5,10 @@ and everything a pure function of pytrees, so `jax.jit`, `jax.vmap` and `jax.gra
 a whole simulation.
 """
 
+from . import _xla
+
+XLA_DEFAULTS = _xla.configure()  # XLA:CPU flags for speed; see jaxparticles/_xla.py
+
 from ._colliders.base import (
     AbstractCollider as AbstractCollider,
     Contact as Contact,
@@ -12,6 +16,7 @@ from ._colliders.base import (
     restitution_for_damping as restitution_for_damping,
 )
 from ._colliders.shapes import Box as Box, Plane as Plane, SDF as SDF, Sphere as Sphere
+from ._batch import sharded_map as sharded_map
 from ._fit import FitResult as FitResult, fit as fit, trainable as trainable
 from ._observations import (
     Observations as Observations,
@@ -23,6 +28,7 @@ from ._forces.base import (
     AbstractDirectForce as AbstractDirectForce,
     AbstractDissipation as AbstractDissipation,
     AbstractForce as AbstractForce,
+    AbstractPairInteraction as AbstractPairInteraction,
     AbstractPotential as AbstractPotential,
 )
 from ._forces.constraint import Coincidence as Coincidence, Constraint as Constraint, Distance as Distance

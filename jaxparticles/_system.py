@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
-from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPotential
+from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPairInteraction, AbstractPotential
 from ._forces.field import ForceField
 from ._particles import Particles
 
@@ -95,14 +95,20 @@ class System(eqx.Module):
         return sum((f.dissipation(x, v, m, t) for f in self._all if isinstance(f, AbstractDissipation)), jnp.zeros((), x.dtype))
 
     def _force(self, x, v, m, t):
+        pair = [g for g in self._all if isinstance(g, AbstractPairInteraction)]
+        rest = [g for g in self._all if not isinstance(g, AbstractPairInteraction)]
         f = jnp.zeros_like(x)
-        if any(isinstance(g, AbstractPotential) for g in self._all):
-            f = f - jax.grad(self._potential, argnums=0)(x, m, t)
-        if any(isinstance(g, AbstractDissipation) for g in self._all):
-            f = f - jax.grad(self._dissipation, argnums=1)(x, v, m, t)
-        for g in self._all:
+        if any(isinstance(g, AbstractPotential) for g in rest):
+            potential = lambda x: sum(g.potential_energy(x, m, t) for g in rest if isinstance(g, AbstractPotential))
+            f = f - jax.grad(potential)(x)
+        if any(isinstance(g, AbstractDissipation) for g in rest):
+            dissipation = lambda v: sum(g.dissipation(x, v, m, t) for g in rest if isinstance(g, AbstractDissipation))
+            f = f - jax.grad(dissipation)(v)
+        for g in rest:
             if isinstance(g, AbstractDirectForce):
                 f = f + g.direct_force(x, v, m, t)
+        for g in pair:
+            f = f + _pair_force(g, x, v, t)
         return f
 
     # -- public ---------------------------------------------------------------------------------
@@ -148,3 +154,16 @@ class System(eqx.Module):
         x, v = y
         m, free = args
         return v, self.acceleration(t, x, v, m, free)
+
+
+def _pair_force(g, x, v, t):
+    """`-∂(U + D)/∂(x, v)` of a pair interaction: per-pair gradients with respect to each pair's
+    own separation and relative velocity, then scalar scatters per component."""
+    i, j = g.pairs[:, 0], g.pairs[:, 1]
+    l, l_dot = x[i] - x[j], v[i] - v[j]
+    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(l, t)))(l)
+    if is_velocity_dependent(g):
+        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(l, l_dot, t)))(l_dot)
+    n = x.shape[0]
+    # Two scalar segment sums per component (faster here than one over the concatenated ends).
+    return jnp.stack([jax.ops.segment_sum(grad_l[:, k], j, n) - jax.ops.segment_sum(grad_l[:, k], i, n) for k in range(x.shape[1])], axis=1)

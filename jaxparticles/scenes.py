@@ -81,24 +81,91 @@ def cloth(
     h = size / (max(nx, ny) - 1)
     i, j = np.meshgrid(np.arange(nx), np.arange(ny))
     x = np.stack([i.ravel() * h, np.zeros(nx * ny), -j.ravel() * h], axis=1)
-    idx = lambda a, b: b * nx + a
-    pairs = []
-    for b in range(ny):
-        for a in range(nx):
-            if a + 1 < nx:
-                pairs.append((idx(a, b), idx(a + 1, b)))
-            if b + 1 < ny:
-                pairs.append((idx(a, b), idx(a, b + 1)))
-            if shear and a + 1 < nx and b + 1 < ny:
-                pairs += [(idx(a, b), idx(a + 1, b + 1)), (idx(a + 1, b), idx(a, b + 1))]
-            if bend and a + 2 < nx:
-                pairs.append((idx(a, b), idx(a + 2, b)))
-            if bend and b + 2 < ny:
-                pairs.append((idx(a, b), idx(a, b + 2)))
-    pairs = np.asarray(pairs)
+    idx = np.arange(nx * ny).reshape(ny, nx)  # idx[b, a] = b * nx + a
+    groups = [(idx[:, :-1], idx[:, 1:]), (idx[:-1, :], idx[1:, :])]  # structural: along x, along z
+    if shear:
+        groups += [(idx[:-1, :-1], idx[1:, 1:]), (idx[:-1, 1:], idx[1:, :-1])]
+    if bend:
+        groups += [(idx[:, :-2], idx[:, 2:]), (idx[:-2, :], idx[2:, :])]
+    pairs = np.concatenate([np.stack([a.ravel(), b.ravel()], axis=1) for a, b in groups])
     rest = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
     p = Particles(jnp.asarray(x), m=mass / (nx * ny), pinned=jnp.asarray([0, nx - 1]))
     forces = [_gravity(3, gravity), Springs(pairs, stiffness, damping, rest)]
     if drag:
         forces.append(Drag(drag))
     return p, System(forces)
+
+
+_LATTICE_OFFSETS = np.array([
+    (1, 0, 0), (0, 1, 0), (0, 0, 1),  # edges
+    (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1),  # face diagonals
+    (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1),  # body diagonals
+])
+
+
+def lattice(
+    nx: int = 5,
+    ny: int = 5,
+    nz: int = 5,
+    spacing: float = 0.1,
+    mass: float = 1.0,
+    stiffness=2000.0,
+    damping=1.0,
+    origin=(0.0, 0.0, 0.0),
+    gravity: float = 9.81,
+):
+    """A 3-D soft body: an `nx * ny * nz` lattice of particles (total `mass`, kg) `spacing` m
+    apart from `origin`, each joined to its 26 neighbours (edges, face and body diagonals) by
+    damped springs at rest length, under gravity along -z; nothing pinned.
+
+    Particle `(a, b, c)` has index `(c * ny + b) * nx + a`. Returns `(Particles, System)` with
+    forces `(Gravity, Springs)`.
+    """
+    if min(nx, ny, nz) < 2:
+        raise ValueError(f"lattice: nx, ny and nz must be >= 2, got {nx}, {ny}, {nz}")
+    a, b, c = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+    grid = np.stack([a, b, c], -1).reshape(-1, 3)  # (a, b, c) per particle, in any order
+    index = lambda g: (g[:, 2] * ny + g[:, 1]) * nx + g[:, 0]
+    order = np.argsort(index(grid))
+    grid = grid[order]
+    shape = np.array([nx, ny, nz])
+    pairs = []
+    for off in _LATTICE_OFFSETS:
+        other = grid + off
+        ok = np.all((other >= 0) & (other < shape), axis=1)
+        pairs.append(np.stack([index(grid[ok]), index(other[ok])], 1))
+    pairs = np.concatenate(pairs)
+    x = np.asarray(origin, float) + spacing * grid
+    rest = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    p = Particles(jnp.asarray(x), m=mass / len(x))
+    return p, System([_gravity(3, gravity), Springs(pairs, stiffness, damping, rest)])
+
+
+def cloud(
+    n: int = 1000,
+    radius: float = 0.5,
+    mass: float = 1.0,
+    center=(0.0, 0.0, 1.0),
+    speed: float = 0.0,
+    dim: int = 3,
+    gravity: float = 9.81,
+    seed: int = 0,
+):
+    """A cloud of `n` particles (total `mass`) uniformly inside a ball of `radius` m about
+    `center`, with random velocities of magnitude up to `speed` (m/s), under gravity along the
+    last axis; no springs (add colliders, or pair contact, to make it interesting). Positions
+    and velocities are drawn with numpy's generator seeded by `seed`, so a scene is reproducible.
+    Returns `(Particles, System)` with forces `(Gravity,)`.
+    """
+    if n < 1:
+        raise ValueError(f"cloud: n must be >= 1, got {n}")
+    if not 1 <= dim <= 3:
+        raise ValueError(f"cloud: dim must be 1, 2 or 3, got {dim}")
+    center = np.asarray(center, float)
+    if center.shape != (dim,):
+        raise ValueError(f"cloud: center must have {dim} coordinates, got shape {center.shape}")
+    rng = np.random.default_rng(seed)
+    ball = lambda: (lambda u: u / np.linalg.norm(u, axis=1, keepdims=True))(rng.normal(size=(n, dim))) * rng.random((n, 1)) ** (1 / dim)
+    x = center + radius * ball()
+    v = speed * ball()
+    return Particles(jnp.asarray(x), jnp.asarray(v), m=mass / n), System([_gravity(dim, gravity)])

@@ -9,7 +9,8 @@ import abc
 from collections.abc import Callable
 
 import equinox as eqx
-from jaxtyping import Array, Float, Scalar
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int, Scalar
 
 
 class AbstractForce(eqx.Module):
@@ -53,6 +54,42 @@ class AbstractDirectForce(AbstractForce):
         self, x: Float[Array, "N d"], v: Float[Array, "N d"], m: Float[Array, " N"], t: Scalar
     ) -> Float[Array, "N d"]:
         """Force `(N, d)` (N) on each particle."""
+
+
+class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
+    r"""A force between pairs of particles that depends only on each pair's separation
+    $l = x_i - x_j$ and relative velocity $\dot l = v_i - v_j$ (springs, pair repulsion).
+
+    A subclass gives the energy and dissipation *per pair*; the totals
+    $U = \sum_s e_s(l_s)$ and $D = \sum_s \delta_s(l_s, \dot l_s)$ follow, and remain the
+    source of truth. [`jaxparticles.System`][] derives the forces from them the fast way: the
+    gradient of each pair's term with respect to its own separation, $g_s = \partial e_s/\partial l_s$,
+    then one scalar scatter per component ($f_i \mathrel{-}= g_s$, $f_j \mathrel{+}= g_s$) —
+    equal to $-\partial U/\partial x$, without the row scatter `jax.grad` of `x[pairs]` makes.
+    """
+
+    pairs: eqx.AbstractVar[Int[Array, "S 2"]]
+
+    @abc.abstractmethod
+    def pair_energy(self, l: Float[Array, "S d"], t: Scalar) -> Float[Array, " S"]:
+        """Energy (J) of each pair, given the separations `l` `(S, d)` (m)."""
+
+    def pair_dissipation(self, l: Float[Array, "S d"], l_dot: Float[Array, "S d"], t: Scalar) -> Float[Array, " S"]:
+        """Dissipation (W/2) of each pair, given separations `l` and relative velocities
+        `l_dot` `(S, d)`. Default: none."""
+        del t
+        return jnp.zeros(l.shape[:1], l.dtype)
+
+    def separations(self, x: Float[Array, "N d"]) -> Float[Array, "S d"]:
+        return x[self.pairs[:, 0]] - x[self.pairs[:, 1]]
+
+    def potential_energy(self, x, m, t):
+        del m
+        return jnp.sum(self.pair_energy(self.separations(x), t))
+
+    def dissipation(self, x, v, m, t):
+        del m
+        return jnp.sum(self.pair_dissipation(self.separations(x), self.separations(v), t))
 
 
 class _StaticFn(eqx.Module):

@@ -3,10 +3,10 @@ from jaxtyping import Array, Float, Int
 
 from .._numerics import safe_norm, safe_unit
 from .._validation import as_float, as_index, check_index_range, check_scalar_or
-from .base import AbstractDissipation, AbstractPotential
+from .base import AbstractPairInteraction
 
 
-class Springs(AbstractPotential, AbstractDissipation):
+class Springs(AbstractPairInteraction):
     r"""Damped springs between pairs of particles (the lecture's damped spring), vectorised.
 
     With $l = x_1 - x_2$ for each pair, the energy and the dissipation are
@@ -53,13 +53,10 @@ class Springs(AbstractPotential, AbstractDissipation):
     def check(self, x):
         return check_index_range(self.pairs, x.shape[0], "Springs.pairs", x)
 
-    def potential_energy(self, x, m, t):
-        del m, t
-        l = x[self.pairs[:, 0]] - x[self.pairs[:, 1]]
-        return 0.5 * jnp.sum(self.stiffness * (safe_norm(l) - self.rest_length) ** 2)
+    def pair_energy(self, l, t):
+        del t
+        return 0.5 * self.stiffness * (safe_norm(l) - self.rest_length) ** 2
 
-    def dissipation(self, x, v, m, t):
-        del m, t
-        i, j = self.pairs[:, 0], self.pairs[:, 1]
-        c_dot = jnp.sum((v[i] - v[j]) * safe_unit(x[i] - x[j]), axis=-1)
-        return 0.5 * jnp.sum(self.damping * c_dot**2)
+    def pair_dissipation(self, l, l_dot, t):
+        del t
+        return 0.5 * self.damping * jnp.sum(l_dot * safe_unit(l), axis=-1) ** 2

@@ -1,0 +1,177 @@
+"""Speed of `jp.simulate` against hand-written baselines, measured in one run.
+
+The workload (issue "Speed and scale"): a float32 cloth with structural, shear and bend springs
+(~6 per particle, damped), gravity, drag and a soft ground, semi-implicit (symplectic) Euler,
+in particle-steps per second at steady state (100 steps per compiled call, best of 3):
+
+- `jaxparticles`: `jp.simulate` with the system's energy-derived forces (the pair path);
+- `JAX, -grad of summed energy`: `jax.grad` of the total spring energy over `x[pairs]` (the
+  naive derivation, a row scatter);
+- `JAX, hand-written forces`: the lecture's force law written out, one scalar `segment_sum`
+  per component, in a `lax.scan`;
+- `numpy`: vectorised, `np.bincount` scatters (10 steps per call).
+
+Then the gradient of a 100-step rollout's loss with respect to (stiffness, damping), as a ratio
+to the forward pass, and XLA's peak memory of the compiled gradient, for `jp.simulate` with
+diffrax's default adjoint and with a checkpoint per step, and for the hand-written scan.
+
+    python experiments/benchmark.py                  # 1k, 16k, 262k particles
+    python experiments/benchmark.py --sides 32 128
+"""
+
+import argparse
+import time
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxparticles as jp
+
+DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
+
+
+def build(side):
+    p, system = jp.scenes.cloth(nx=side, ny=side, size=1.0, mass=1e-3 * side * side, stiffness=KS,
+                                damping=KD, shear=True, bend=True, drag=DRAG)
+    ground = jp.Plane(jnp.array([0.0, 0.0, -0.9]), jnp.array([0.0, 0.0, 1.0]), stiffness=KG)
+    return p, jp.System(system.forces, colliders=[ground])
+
+
+def hand_step(p, springs, naive=False):
+    i, j = springs.pairs[:, 0], springs.pairs[:, 1]
+    rest, n = springs.rest_length, p.n
+    inv_m = (p.free / p.m)[:, None]
+    g = jnp.array([0.0, 0.0, -9.81], jnp.float32)
+
+    def spring_force(x, v, ks, kd):
+        if naive:
+            def energy(x):
+                return 0.5 * jnp.sum(ks * (jp.safe_norm(x[i] - x[j]) - rest) ** 2)
+
+            def dissipation(v):
+                l = x[i] - x[j]
+                return 0.5 * jnp.sum(kd * jnp.sum((v[i] - v[j]) * l, -1) ** 2 / jnp.maximum(jnp.sum(l * l, -1), 1e-30))
+
+            return -jax.grad(energy)(x) - jax.grad(dissipation)(v)
+        l, ld = x[i] - x[j], v[i] - v[j]
+        length = jnp.sqrt(jnp.sum(l * l, -1))
+        u = l / jnp.maximum(length, 1e-12)[:, None]
+        fs = -(ks * (length - rest) + kd * jnp.sum(ld * u, -1))[:, None] * u
+        return jnp.stack([jax.ops.segment_sum(fs[:, k], i, n) - jax.ops.segment_sum(fs[:, k], j, n) for k in range(3)], 1)
+
+    def step(state, ks, kd):
+        x, v = state
+        f = spring_force(x, v, ks, kd) + p.m[:, None] * g - DRAG * v
+        f = f.at[:, 2].add(KG * jnp.maximum(0.0, -0.9 - x[:, 2]))
+        v = v + DT * f * inv_m
+        return x + DT * v, v
+
+    return step
+
+
+def hand_rollout(p, springs, naive=False):
+    step = hand_step(p, springs, naive)
+
+    def run(ks, kd, steps=STEPS):
+        (x, v), _ = jax.lax.scan(lambda s, _: (step(s, ks, kd), None), (p.x, p.v), None, length=steps)
+        return x
+
+    return run
+
+
+def numpy_rollout(p, springs):
+    i, j = np.asarray(springs.pairs[:, 0]), np.asarray(springs.pairs[:, 1])
+    rest, m, free = np.asarray(springs.rest_length, np.float32), np.asarray(p.m), np.asarray(p.free)
+    n = p.n
+
+    def run(x, v, steps):
+        for _ in range(steps):
+            l, ld = x[i] - x[j], v[i] - v[j]
+            length = np.sqrt(np.sum(l * l, -1))
+            u = l / np.maximum(length, 1e-12)[:, None]
+            fs = -(KS * (length - rest) + KD * np.sum(ld * u, -1))[:, None] * u
+            f = np.stack([np.bincount(i, fs[:, k], n) - np.bincount(j, fs[:, k], n) for k in range(3)], 1).astype(np.float32)
+            f[:, 2] += -9.81 * m + KG * np.maximum(0.0, -0.9 - x[:, 2])
+            f -= DRAG * v
+            v = v + DT * f * (free / m)[:, None]
+            x = x + DT * v
+        return x, v
+
+    return run
+
+
+def best(f, *args, repeats=3):
+    jax.block_until_ready(f(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def peak_mb(jitted, *args):
+    m = jitted.lower(*args).compile().memory_analysis()
+    return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2**20
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sides", type=int, nargs="+", default=[32, 128, 512], help="cloth side: n = side^2 particles")
+    args = ap.parse_args(argv)
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; XLA defaults: {jp.XLA_DEFAULTS}; float32, dt={DT}, {STEPS} steps per call\n")
+    rows, grads = [], []
+    for side in args.sides:
+        p, system = build(side)
+        springs = system.forces[1]
+        n = p.n
+        theta = (jnp.asarray(KS), jnp.asarray(KD))
+
+        def with_params(ks, kd):
+            return jp.System([system.forces[0], jp.Springs(springs.pairs, ks, kd, springs.rest_length), system.forces[2]], system.colliders)
+
+        def ours(ks, kd, adjoint=None):
+            return jp.simulate(with_params(ks, kd), p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
+
+        fwd = {
+            "jaxparticles simulate (energy-derived)": jax.jit(ours),
+            "JAX, -grad of summed energy (naive)": jax.jit(hand_rollout(p, springs, naive=True)),
+            "JAX, hand-written forces": jax.jit(hand_rollout(p, springs)),
+        }
+        t_ref = None
+        for name, f in fwd.items():
+            t = best(f, *theta)
+            t_ref = t if name.startswith("JAX, hand") else t_ref
+            rows.append((name, n, n * STEPS / t, t))
+        np_steps = 10
+        run_np = numpy_rollout(p, springs)
+        x0, v0 = np.asarray(p.x), np.asarray(p.v)
+        run_np(x0, v0, 1)
+        t = time.perf_counter()
+        run_np(x0, v0, np_steps)
+        t_np = time.perf_counter() - t
+        rows.append(("numpy, vectorised (bincount)", n, n * np_steps / t_np, t_np * STEPS / np_steps))
+        for name, _, rate, t in rows[-4:]:
+            print(f"{name:<42}{n:>8} particles {rate / 1e6:>8.2f} M particle-steps/s   {t_ref / t:>5.2f}x hand-written", flush=True)
+
+        target = p.x + 0.01
+        loss_ours = lambda th, adjoint=None: jnp.mean((ours(th[0], th[1], adjoint) - target) ** 2)
+        hand = hand_rollout(p, springs)
+        loss_hand = lambda th: jnp.mean((hand(th[0], th[1]) - target) ** 2)
+        th = jnp.stack(theta)
+        t_fwd_ours, t_fwd_hand = best(jax.jit(lambda th: loss_ours(th)), th), best(jax.jit(loss_hand), th)
+        for name, g, t_fwd in (
+            ("jaxparticles, default adjoint", jax.jit(jax.grad(loss_ours)), t_fwd_ours),
+            ("jaxparticles, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)))), t_fwd_ours),
+            ("JAX hand-written scan, jax.grad", jax.jit(jax.grad(loss_hand)), t_fwd_hand),
+        ):
+            t = best(g, th)
+            grads.append((name, n, t / t_fwd, peak_mb(g, th)))
+            print(f"{'gradient: ' + name:<42}{n:>8} particles {t / t_fwd:>8.2f}x forward   peak {grads[-1][3]:>9.1f} MiB", flush=True)
+        print()
+
+
+if __name__ == "__main__":
+    main()
