@@ -13,7 +13,8 @@ in particle-steps per second at steady state (100 steps per compiled call, best 
 
 Then the gradient of a 100-step rollout's loss with respect to (stiffness, damping), as a ratio
 to the forward pass, and XLA's peak memory of the compiled gradient, for `jp.simulate` with
-diffrax's default adjoint and with a checkpoint per step, and for the hand-written scan.
+diffrax's default adjoint and with a checkpoint per step, and for the hand-written scan with
+`jax.checkpoint` on each step.
 
     python experiments/benchmark.py                  # 1k, 16k, 262k particles
     python experiments/benchmark.py --sides 32 128
@@ -71,8 +72,9 @@ def hand_step(p, springs, naive=False):
     return step
 
 
-def hand_rollout(p, springs, naive=False):
+def hand_rollout(p, springs, naive=False, remat=False):
     step = hand_step(p, springs, naive)
+    step = jax.checkpoint(step) if remat else step  # for gradients: store only each step's state
 
     def run(ks, kd, steps=STEPS):
         (x, v), _ = jax.lax.scan(lambda s, _: (step(s, ks, kd), None), (p.x, p.v), None, length=steps)
@@ -158,14 +160,14 @@ def main(argv=None):
 
         target = p.x + 0.01
         loss_ours = lambda th, adjoint=None: jnp.mean((ours(th[0], th[1], adjoint) - target) ** 2)
-        hand = hand_rollout(p, springs)
+        hand = hand_rollout(p, springs, remat=True)
         loss_hand = lambda th: jnp.mean((hand(th[0], th[1]) - target) ** 2)
         th = jnp.stack(theta)
         t_fwd_ours, t_fwd_hand = best(jax.jit(lambda th: loss_ours(th)), th), best(jax.jit(loss_hand), th)
         for name, g, t_fwd in (
             ("jaxparticles, default adjoint", jax.jit(jax.grad(loss_ours)), t_fwd_ours),
             ("jaxparticles, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)))), t_fwd_ours),
-            ("JAX hand-written scan, jax.grad", jax.jit(jax.grad(loss_hand)), t_fwd_hand),
+            ("JAX hand-written scan, checkpoint per step", jax.jit(jax.grad(loss_hand)), t_fwd_hand),
         ):
             t = best(g, th)
             grads.append((name, n, t / t_fwd, peak_mb(g, th)))

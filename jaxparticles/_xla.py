@@ -1,8 +1,8 @@
 """XLA:CPU settings jaxparticles needs to be fast, applied only where the user has not decided.
 
 On jaxlib 0.10, XLA:CPU's YNNPACK fusions make particle workloads (gathers, scalar scatters and
-elementwise spring math over 10^3-10^6 elements) 2-4x slower; `experiments/benchmark.py`
-measures it. `import jaxparticles` therefore appends `--xla_cpu_experimental_ynn_fusion_type=`
+elementwise spring math over 10^3-10^6 elements) about 2x slower (compare
+`JAXPARTICLES_XLA_DEFAULTS=0 python experiments/benchmark.py` with the default run). `import jaxparticles` therefore appends `--xla_cpu_experimental_ynn_fusion_type=`
 (turning them off) to `XLA_FLAGS`, unless
 
 - `XLA_FLAGS` already sets `xla_cpu_experimental_ynn_fusion_type` (the user's value is kept),
@@ -46,7 +46,7 @@ def configure() -> str:
         if jax.default_backend() == "cpu":
             warnings.warn(
                 "jaxparticles was imported after JAX started its CPU backend, so XLA:CPU's YNNPACK "
-                "fusions stay on (2-4x slower for particle systems on jaxlib 0.10). Import "
+                "fusions stay on (about 2x slower for particle systems on jaxlib 0.10). Import "
                 f"jaxparticles before running any JAX code, or set XLA_FLAGS={FLAG} yourself.",
                 stacklevel=3,
             )
