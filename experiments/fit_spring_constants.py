@@ -71,12 +71,16 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=40, help="observed frames in the window")
     ap.add_argument("--ground", type=float, default=1.08, help="depth of the ground below the pins (m)")
     ap.add_argument("--iterations", type=int, default=40, help="L-BFGS iterations")
-    ap.add_argument("--per-spring", action="store_true", help="then fit one stiffness per spring")
+    ap.add_argument("--per-spring", action="store_true", help="then fit one stiffness per spring (runs in float64)")
     ap.add_argument("--spring-iterations", type=int, default=20, help="L-BFGS iterations of the per-spring stage")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tolerance", type=float, default=0.02, help="relative stiffness error that counts as a miss")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).parent / "out")
     args = ap.parse_args(argv)
+    if args.per_spring:
+        # Per-spring refinements change a float32 loss near the noise floor by less than its
+        # resolution (~1e-7 relative): L-BFGS's line search then sees no decrease and stalls.
+        jax.config.update("jax_enable_x64", True)
     wall = time.perf_counter()
 
     p, true = make_cloth(args.n, TRUE_STIFFNESS, TRUE_DAMPING, args.ground)
