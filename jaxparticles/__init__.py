@@ -31,15 +31,18 @@ from ._forces.base import (
     AbstractPairInteraction as AbstractPairInteraction,
     AbstractPotential as AbstractPotential,
 )
+from ._forces.contact import SoftSpheres as SoftSpheres
 from ._forces.constraint import Coincidence as Coincidence, Constraint as Constraint, Distance as Distance
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential
 from ._forces.gravity import Gravity as Gravity
 from ._forces.springs import Springs as Springs
+from ._neighbors import NeighborList as NeighborList, neighbor_list as neighbor_list
 from ._numerics import safe_norm as safe_norm
 from ._particles import Particles as Particles, kinetic_energy as kinetic_energy
 from ._simulate import simulate as simulate
 from ._simulate_exact import simulate_exact as simulate_exact
+from ._simulate_neighbors import simulate_rebuilding as simulate_rebuilding
 from ._solver.hard_contact import HardContactEuler as HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet

@@ -1,0 +1,66 @@
+"""Particle–particle contact: soft spheres over a neighbour list."""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .._neighbors import NeighborList
+from .._numerics import safe_norm
+from .._validation import as_float
+from .base import AbstractPairInteraction
+
+
+class SoftSpheres(AbstractPairInteraction):
+    r"""Soft-sphere repulsion between particles of radius $r$: for every pair of the
+    neighbour list at distance $|l| < 2r$, the overlap energy
+
+    $$e = \tfrac{k}{2}\,(2r - |l|)^2,$$
+
+    whose negative gradient pushes the pair apart with force $k(2r - |l|)$ along $l/|l|$
+    (0 for coincident particles). The pairs come from a [`jaxparticles.NeighborList`][] built
+    with `cutoff >= 2 * radius`; rebuild it with `neighbors.update(x)` between solves and check
+    `neighbors.overflow`.
+
+    **Arguments:**
+
+    - `neighbors`: the [`jaxparticles.NeighborList`][].
+    - `radius`: $r$ (m), `> 0`, scalar.
+    - `stiffness`: $k$ (N/m), `>= 0`, scalar.
+    """
+
+    neighbors: NeighborList
+    radius: Float[Array, ""]
+    stiffness: Float[Array, ""]
+
+    def __init__(self, neighbors: NeighborList, radius, stiffness):
+        if not isinstance(neighbors, NeighborList):
+            raise ValueError(f"SoftSpheres.neighbors: expected a jaxparticles.NeighborList, got {type(neighbors).__name__}")
+        self.radius = as_float(radius, "SoftSpheres.radius", sign="positive")
+        self.stiffness = as_float(stiffness, "SoftSpheres.stiffness", sign="nonnegative")
+        for name in ("radius", "stiffness"):
+            if getattr(self, name).shape != ():
+                raise ValueError(f"SoftSpheres.{name}: expected a scalar, got shape {getattr(self, name).shape}")
+        if float(2 * self.radius) > neighbors.cutoff + neighbors.skin + 1e-12 and not _traced(self.radius):
+            raise ValueError(f"SoftSpheres.radius: the neighbour list's cutoff {neighbors.cutoff} is shorter than the "
+                             f"contact distance 2 * radius = {2 * float(self.radius)}; build it with cutoff >= 2 * radius")
+        self.neighbors = neighbors
+
+    @property
+    def pairs(self) -> Int[Array, "C 2"]:
+        return self.neighbors.pairs
+
+    def check(self, x):
+        if x.shape != self.neighbors.reference.shape:
+            raise ValueError(f"SoftSpheres.neighbors: built for positions of shape {self.neighbors.reference.shape}, "
+                             f"got {x.shape}")
+        return x
+
+    def pair_energy(self, l, t):
+        del t
+        overlap = jnp.maximum(2 * self.radius - safe_norm(l), 0.0)
+        return 0.5 * self.stiffness * overlap**2 * self.neighbors.mask
+
+
+def _traced(a) -> bool:
+    from .._validation import concrete
+
+    return concrete(a) is None
