@@ -4,8 +4,8 @@
    from all N(N-1)/2 pairs, timed (best of 3, float32) for growing N: the list is O(N), all
    pairs O(N^2). Both give the same forces (checked here; `tests/test_contact.py` checks
    against brute force).
-2. A granular pile: 10 000 soft spheres (radius 1 cm) dropped into a box, simulated with
-   `jp.simulate_rebuilding` (the list brought up to date every 10 steps; overflow and a too
+2. A granular pile: 10 000 soft spheres (radius 1 cm, 4 g) dropped as a cube into a box, with contact damping, simulated with
+   `jp.simulate_rebuilding` (the list, with a 3 cm skin, brought up to date every 8 steps; overflow and a too
    long chunk are errors). Prints the time, the kinetic energy, the deepest overlap and the
    pile's height; saves experiments/out/granular_pile.png.
 
@@ -23,7 +23,7 @@ import numpy as np
 import jaxparticles as jp
 from _plotting import save, subplots
 
-R, K = 0.01, 200.0  # sphere radius (m), contact stiffness (N/m)
+R, K = 0.01, 1000.0  # sphere radius (m), contact stiffness (N/m)
 
 
 def best(f, *args, repeats=3):
@@ -49,7 +49,7 @@ def scaling(ns):
         side = (n * (2.2 * R) ** 3) ** (1 / 3)  # a random packing, ~half the density of touching
         x = jnp.asarray(np.random.default_rng(0).random((n, 3)) * side, jnp.float32)
         nl = jp.neighbor_list(x, 2 * R, skin=0.5 * R)
-        build = best(jax.jit(lambda nl, x: nl.update(x, -1.0)), nl, x)  # distance -1: always rebuild
+        build = best(jax.jit(lambda nl, x: nl.rebuild(x)), nl, x)
         contact = jp.System([jp.SoftSpheres(nl, R, K)])
         p = jp.Particles(x)
         t_list = best(jax.jit(lambda p: contact.force(p)), p)
@@ -62,13 +62,22 @@ def scaling(ns):
 
 
 def pile(n, t1, out):
-    p, gravity = jp.scenes.cloud(n=n, radius=0.12, center=(0.0, 0.0, 0.25), mass=n * 4e-3, seed=1)
-    box = jp.Box(jnp.array([0.0, 0.0, 0.25]), jnp.array([0.1, 0.1, 0.3]), inside=True, stiffness=1e3)
+    # n spheres on a jittered lattice 2.5 R apart in a cube, dropped into a box
+    side = int(np.ceil(n ** (1 / 3)))  # a cube of side^3 >= n lattice sites
+    k = np.arange(n)
+    grid = np.stack([k % side, (k // side) % side, k // (side * side)], 1)
+    rng = np.random.default_rng(1)
+    x = (grid - np.array([side / 2 - 0.5, side / 2 - 0.5, 0.0])) * 2.5 * R + 0.2 * R * rng.normal(size=(n, 3))
+    x[:, 2] += 0.1
+    half = 0.5 * side * 2.5 * R + R
+    top = float(x[:, 2].max()) + 2 * R
+    p = jp.Particles(jnp.asarray(x, jnp.float32), jnp.asarray(0.1 * rng.normal(size=(n, 3)), jnp.float32), m=4e-3)
+    box = jp.Box(jnp.array([0.0, 0.0, top / 2]), jnp.array([half, half, top / 2]), inside=True, stiffness=1e3)
     drag = jp.Drag(2e-3)  # a little air drag settles the pile
-    nl = jp.neighbor_list(p.x, 2 * R, skin=R, capacity=12 * n, cell_capacity=64,
-                          lower=[-0.1, -0.1, -0.05], upper=[0.1, 0.1, 0.55])
-    system = jp.System([gravity.forces[0], drag, jp.SoftSpheres(nl, R, K)], colliders=[box])
-    run = jax.jit(lambda s, q: jp.simulate_rebuilding(s, q, t1=t1, dt=2e-4, chunk=10))
+    nl = jp.neighbor_list(p.x, 2 * R, skin=3 * R, capacity=40 * n, cell_capacity=96,
+                          lower=[-half, -half, 0.0], upper=[half, half, top])
+    system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -9.81])), drag, jp.SoftSpheres(nl, R, K, damping=0.05)], colliders=[box])
+    run = jax.jit(lambda s, q: jp.simulate_rebuilding(s, q, t1=t1, dt=2e-4, chunk=8))
     start = time.perf_counter()
     traj = jax.block_until_ready(run(system, p))
     elapsed = time.perf_counter() - start
@@ -80,7 +89,7 @@ def pile(n, t1, out):
     print(f"\npile: {n} spheres of radius {R} m, {int(round(t1 / 2e-4))} steps of 2e-4 s in {elapsed:.1f} s "
           f"(compilation included), {n * t1 / 2e-4 / elapsed / 1e6:.2f} M particle-steps/s")
     print(f"  kinetic energy {ke:.3e} J, deepest overlap {overlap / R:.2f} R, contacts {len(i)}, "
-          f"pile top z = {x[:, 2].max():.3f} m (floor at -0.05 m)")
+          f"pile top z = {x[:, 2].max():.3f} m (floor at 0)")
     fig, ax = subplots(1, 2, figsize=(10, 4.5))
     ax[0].scatter(x[:, 0], x[:, 2], s=1)
     ax[0].set(xlabel="x (m)", ylabel="z (m)", title=f"pile at t = {t1} s (side view)", aspect="equal")

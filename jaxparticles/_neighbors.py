@@ -52,6 +52,10 @@ class NeighborList(eqx.Module):
         moved = jnp.max(jnp.sum((x - self.reference) ** 2, axis=-1))
         return moved > distance**2
 
+    def rebuild(self, x: Float[Array, "N d"]) -> "NeighborList":
+        """Rebuilt from `x` (same grid and capacities); works under `jit`."""
+        return _build(self, x)
+
     def update(self, x: Float[Array, "N d"], distance=None) -> "NeighborList":
         """Rebuilt from `x` if `needs_rebuild(x, distance)`, else unchanged; works under `jit`."""
         return jax.lax.cond(self.needs_rebuild(x, distance), lambda: _build(self, x), lambda: self)

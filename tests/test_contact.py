@@ -87,3 +87,16 @@ def test_rebuilding_simulation_matches_a_fixed_all_pairs_list(x64):
     # A chunk too long for the skin is an error, not silently missed pairs.
     with pytest.raises(Exception, match="moved more than skin/2"):
         jax.block_until_ready(jp.simulate_rebuilding(fast, p, t1=0.3, dt=5e-4, chunk=300).x)
+
+
+def test_contact_damping_takes_energy_only_during_contact(x64):
+    # With damping the head-on collision loses kinetic energy (restitution < 1) but keeps
+    # momentum; before contact nothing is dissipated.
+    p = jp.Particles(jnp.array([[0.0, 0.0], [0.5, 0.0]]), jnp.array([[1.0, 0.0], [-0.5, 0.0]]), m=jnp.array([1.0, 2.0]))
+    nl = jp.neighbor_list(p.x, 0.2, skin=0.2, lower=[-2.0, -2.0], upper=[2.0, 2.0])
+    system = jp.System([jp.SoftSpheres(nl, 0.1, 1e4, damping=5.0)])
+    traj = jp.simulate_rebuilding(system, p, t1=1.0, dt=1e-4, chunk=100, solver=jp.VelocityVerlet())
+    ke = 0.5 * jnp.sum(p.m[:, None] * traj.v**2, axis=(1, 2))
+    np.testing.assert_allclose(ke[0], 0.75, rtol=1e-12)  # t = 0.01 s: not yet touching
+    assert float(ke[-1]) < 0.7
+    np.testing.assert_allclose(jnp.sum(p.m[:, None] * traj.v[-1], axis=0), [0.0, 0.0], atol=1e-12)

@@ -199,3 +199,12 @@ def test_contact_models_in_float32():
     np.testing.assert_array_equal(hard.x[-1, 0], [0.0, 0.0])
     exact = jp.simulate_exact(system, jp.Particles(jnp.array([[0.0, 1.0]]), m=m), t1=1.2, dt=1e-3)
     np.testing.assert_allclose(exact.impacts[:2], [np.sqrt(2 / G), np.sqrt(2 / G) * (1 + 2 * 0.7)], rtol=1e-5)
+
+
+def test_containers_work_under_jit_of_the_whole_system():
+    # `inside` chooses the geometry: it must stay static when a system is a jit argument.
+    p = jp.Particles(jnp.array([[0.0, 0.0, 0.5]]))
+    for collider in (jp.Sphere(jnp.zeros(3), 1.0, inside=True), jp.Box(jnp.zeros(3), jnp.ones(3), inside=True)):
+        system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -9.81]))], colliders=[collider])
+        x = jax.jit(lambda s: jp.simulate(s, p, t1=1.0, dt=1e-3).x[-1])(system)
+        assert float(x[0, 2]) > -1.0  # held by the container's floor (depth mg/k below it)

@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -74,7 +75,7 @@ class Sphere(AbstractCollider):
 
     center: Float[Array, " d"]
     radius: Float[Array, ""]
-    inside: bool
+    inside: bool = eqx.field(static=True)  # chooses the geometry; a leaf would be traced under jit
     contact: Contact
 
     def __init__(self, center, radius, inside: bool = False, *, contact=None, **kwargs):
@@ -103,7 +104,7 @@ class Box(AbstractCollider):
 
     center: Float[Array, " d"]
     half_extents: Float[Array, " d"]
-    inside: bool
+    inside: bool = eqx.field(static=True)  # chooses the geometry; a leaf would be traced under jit
     contact: Contact
 
     def __init__(self, center, half_extents, inside: bool = False, *, contact=None, **kwargs):

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._neighbors import NeighborList
-from .._numerics import safe_norm
+from .._numerics import safe_norm, safe_unit
 from .._validation import as_float
 from .base import AbstractPairInteraction
 
@@ -25,18 +25,23 @@ class SoftSpheres(AbstractPairInteraction):
     - `neighbors`: the [`jaxparticles.NeighborList`][].
     - `radius`: $r$ (m), `> 0`, scalar.
     - `stiffness`: $k$ (N/m), `>= 0`, scalar.
+    - `damping`: $c$ (N·s/m), `>= 0`, scalar: a normal damping force $-c\,(\dot l\cdot u)\,u$
+        ($u = l/|l|$) while the pair overlaps, from the dissipation
+        $\delta = \tfrac c2 (\dot l\cdot u)^2$. Default 0 (elastic).
     """
 
     neighbors: NeighborList
     radius: Float[Array, ""]
     stiffness: Float[Array, ""]
+    damping: Float[Array, ""]
 
-    def __init__(self, neighbors: NeighborList, radius, stiffness):
+    def __init__(self, neighbors: NeighborList, radius, stiffness, damping=0.0):
         if not isinstance(neighbors, NeighborList):
             raise ValueError(f"SoftSpheres.neighbors: expected a jaxparticles.NeighborList, got {type(neighbors).__name__}")
         self.radius = as_float(radius, "SoftSpheres.radius", sign="positive")
         self.stiffness = as_float(stiffness, "SoftSpheres.stiffness", sign="nonnegative")
-        for name in ("radius", "stiffness"):
+        self.damping = as_float(damping, "SoftSpheres.damping", sign="nonnegative")
+        for name in ("radius", "stiffness", "damping"):
             if getattr(self, name).shape != ():
                 raise ValueError(f"SoftSpheres.{name}: expected a scalar, got shape {getattr(self, name).shape}")
         if float(2 * self.radius) > neighbors.cutoff + neighbors.skin + 1e-12 and not _traced(self.radius):
@@ -58,6 +63,11 @@ class SoftSpheres(AbstractPairInteraction):
         del t
         overlap = jnp.maximum(2 * self.radius - safe_norm(l), 0.0)
         return 0.5 * self.stiffness * overlap**2 * self.neighbors.mask
+
+    def pair_dissipation(self, l, l_dot, t):
+        del t
+        touching = (safe_norm(l) < 2 * self.radius) & self.neighbors.mask
+        return jnp.where(touching, 0.5 * self.damping * jnp.sum(l_dot * safe_unit(l), axis=-1) ** 2, 0.0)
 
 
 def _traced(a) -> bool:
