@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxparticles as jp
+from _timing import best_time, peak_mib
 
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
 
@@ -104,21 +105,6 @@ def numpy_rollout(p, springs):
     return run
 
 
-def best(f, *args, repeats=3):
-    jax.block_until_ready(f(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        times.append(time.perf_counter() - t)
-    return min(times)
-
-
-def peak_mb(jitted, *args):
-    m = jitted.lower(*args).compile().memory_analysis()
-    return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2**20
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sides", type=int, nargs="+", default=[32, 128, 512], help="cloth side: n = side^2 particles")
@@ -144,7 +130,7 @@ def main(argv=None):
         }
         t_ref = None
         for name, f in fwd.items():
-            t = best(f, *theta)
+            t = best_time(f, *theta)
             t_ref = t if name.startswith("JAX, hand") else t_ref
             rows.append((name, n, n * STEPS / t, t))
         np_steps = 10
@@ -163,14 +149,14 @@ def main(argv=None):
         hand = hand_rollout(p, springs, remat=True)
         loss_hand = lambda th: jnp.mean((hand(th[0], th[1]) - target) ** 2)
         th = jnp.stack(theta)
-        t_fwd_ours, t_fwd_hand = best(jax.jit(lambda th: loss_ours(th)), th), best(jax.jit(loss_hand), th)
+        t_fwd_ours, t_fwd_hand = best_time(jax.jit(lambda th: loss_ours(th)), th), best_time(jax.jit(loss_hand), th)
         for name, g, t_fwd in (
             ("jaxparticles, default adjoint", jax.jit(jax.grad(loss_ours)), t_fwd_ours),
             ("jaxparticles, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)))), t_fwd_ours),
             ("JAX hand-written scan, checkpoint per step", jax.jit(jax.grad(loss_hand)), t_fwd_hand),
         ):
-            t = best(g, th)
-            grads.append((name, n, t / t_fwd, peak_mb(g, th)))
+            t = best_time(g, th)
+            grads.append((name, n, t / t_fwd, peak_mib(g.lower(th).compile())))
             print(f"{'gradient: ' + name:<42}{n:>8} particles {t / t_fwd:>8.2f}x forward   peak {grads[-1][3]:>9.1f} MiB", flush=True)
         print()
 

@@ -18,7 +18,6 @@ backward solve (set by dt, or by the tolerances with an adaptive controller).
     python experiments/gradient_accuracy.py
 """
 
-import time
 
 import diffrax
 import equinox as eqx
@@ -30,6 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxparticles as jp  # noqa: E402
+from _timing import best_time  # noqa: E402
 
 TS = jnp.linspace(0.05, 1.0, 20)
 WHERE = lambda s: (s.forces[1].stiffness, s.forces[1].damping, s.forces[2].k)
@@ -61,16 +61,6 @@ def central(f, theta, rel=1e-4):
         return g
 
     return (4 * d(rel / 2) - d(rel)) / 3
-
-
-def timed(f, x, repeats=3):
-    jax.block_until_ready(f(x))
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(x))
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def main():
@@ -110,7 +100,7 @@ def main():
             g = np.asarray(grad(theta))
             err = np.max(np.abs(g - fd) / np.abs(fd))
             diff = np.max(np.abs(g - exact) / np.abs(exact))
-            print(f"{label:<26}{name:<40}{err:>12.2e}{diff:>14.2e}{timed(grad, theta) * 1e3:>11.2f}", flush=True)
+            print(f"{label:<26}{name:<40}{err:>12.2e}{diff:>14.2e}{best_time(grad, theta) * 1e3:>11.2f}", flush=True)
         print()
 
 

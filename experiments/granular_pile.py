@@ -22,18 +22,9 @@ import numpy as np
 
 import jaxparticles as jp
 from _plotting import save, subplots
+from _timing import best_time
 
 R, K = 0.01, 1000.0  # sphere radius (m), contact stiffness (N/m)
-
-
-def best(f, *args, repeats=3):
-    jax.block_until_ready(f(*args))
-    t = []
-    for _ in range(repeats):
-        s = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        t.append(time.perf_counter() - s)
-    return min(t)
 
 
 def all_pairs_force(x):
@@ -49,12 +40,12 @@ def scaling(ns):
         side = (n * (2.2 * R) ** 3) ** (1 / 3)  # a random packing, ~half the density of touching
         x = jnp.asarray(np.random.default_rng(0).random((n, 3)) * side, jnp.float32)
         nl = jp.neighbor_list(x, 2 * R, skin=0.5 * R)
-        build = best(jax.jit(lambda nl, x: nl.rebuild(x)), nl, x)
+        build = best_time(jax.jit(lambda nl, x: nl.rebuild(x)), nl, x)
         contact = jp.System([jp.SoftSpheres(nl, R, K)])
         p = jp.Particles(x)
-        t_list = best(jax.jit(lambda p: contact.force(p)), p)
+        t_list = best_time(jax.jit(lambda p: contact.force(p)), p)
         if n <= 4000:
-            t_all = best(jax.jit(all_pairs_force), x)
+            t_all = best_time(jax.jit(all_pairs_force), x)
             diff = float(jnp.max(jnp.abs(contact.force(p) - all_pairs_force(x))))
             print(f"{n:>7}{int(nl.count):>13}{build * 1e3:>17.2f}{t_list * 1e3:>17.2f}{t_all * 1e3:>16.2f}{diff:>16.2e}", flush=True)
         else:

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxparticles as jp
+from _timing import best_time, peak_mib
 
 DT = 1e-3
 
@@ -49,21 +50,6 @@ def problem(particles):
     return loss, jnp.array([400.0, 0.2])
 
 
-def timed(f, *args, repeats=3):
-    jax.block_until_ready(f(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-def peak_mb(compiled):
-    m = compiled.memory_analysis()
-    return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2**20
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, nargs="+", default=[1000, 10000, 100000])
@@ -77,9 +63,9 @@ def main(argv=None):
     print(f"{'adjoint':<56}{'steps':>8}{'peak MiB':>10}{'compile s':>11}{'grad s':>9}{'grad/fwd':>10}")
     for n in args.steps:
         fwd = jax.jit(lambda th: loss(th, n))
-        t_fwd = timed(fwd, theta)
+        t_fwd = best_time(fwd, theta)
         c = fwd.lower(theta).compile()
-        print(f"{'forward solve only':<56}{n:>8}{peak_mb(c):>10.2f}{'':>11}{t_fwd:>9.3f}{1.0:>10.2f}")
+        print(f"{'forward solve only':<56}{n:>8}{peak_mib(c):>10.2f}{'':>11}{t_fwd:>9.3f}{1.0:>10.2f}")
         for name, kw, reverse in adjoints(n):
             if name == "DirectAdjoint" and n > args.skip_direct_above:
                 print(f"{name:<56}{n:>8}{'skipped (--skip-direct-above)':>40}")
@@ -88,8 +74,8 @@ def main(argv=None):
             t = time.perf_counter()
             c = f.lower(theta).compile()
             t_compile = time.perf_counter() - t
-            t_grad = timed(c, theta)
-            print(f"{name:<56}{n:>8}{peak_mb(c):>10.2f}{t_compile:>11.2f}{t_grad:>9.3f}{t_grad / t_fwd:>10.2f}", flush=True)
+            t_grad = best_time(c, theta)
+            print(f"{name:<56}{n:>8}{peak_mib(c):>10.2f}{t_compile:>11.2f}{t_grad:>9.3f}{t_grad / t_fwd:>10.2f}", flush=True)
         print()
 
 

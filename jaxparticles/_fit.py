@@ -1,7 +1,7 @@
 """Fitting helpers: choose the trained leaves, keep them positive, take jitted optax steps.
 
-Small and composable, optax-style: `fit` is a loop over `make_step`, and each piece can be used
-on its own (`trainable` with `eqx.partition`, `squared_error` in any loss).
+Small and composable, optax-style: `fit` is a Python loop over one jitted optax step, and each
+piece can be used on its own (`trainable` with `eqx.partition`, `squared_error` in any loss).
 """
 
 from collections.abc import Callable
@@ -59,7 +59,8 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     line search then shortens the step. The `losses` are those of the accepted iterates.
     """
     optimizer = optax.lbfgs() if optimizer is None else optimizer
-    params, static = eqx.partition(model, trainable(model, where))
+    spec = trainable(model, where)
+    params, static = eqx.partition(model, spec)
     to_model = (lambda th: eqx.combine(jtu.tree_map(jnp.exp, th), static)) if positive else (lambda th: eqx.combine(th, static))
     theta = jtu.tree_map(jnp.log, params) if positive else params
     objective = lambda th: loss_fn(to_model(th))
@@ -78,7 +79,7 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     losses, history = [], []
     bar = progress if isinstance(progress, ProgressBar) else (ProgressBar(steps) if progress else None)
     for i in range(steps):
-        history.append(eqx.partition(to_model(theta), trainable(model, where))[0])
+        history.append(eqx.filter(to_model(theta), spec))
         theta, state, value = step(theta, state)
         losses.append(value)
         if bar is not None:

@@ -125,10 +125,12 @@ def _cell_coords(nl, x):
     return jnp.clip(c, 0, jnp.asarray(nl.cells) - 1)
 
 
+def _strides(nl):
+    return jnp.asarray(np.cumprod((1,) + nl.cells[:-1]))
+
+
 def _cell_ids(nl, x):
-    c = _cell_coords(nl, x)
-    strides = np.cumprod((1,) + nl.cells[:-1])
-    return jnp.sum(c * jnp.asarray(strides), axis=-1)
+    return jnp.sum(_cell_coords(nl, x) * _strides(nl), axis=-1)
 
 
 def _build(nl, x):
@@ -136,7 +138,9 @@ def _build(nl, x):
     capacity = nl.capacity
     n, d = x.shape
     n_cells = int(np.prod(nl.cells))
-    ids = _cell_ids(nl, x)
+    coords = _cell_coords(nl, x)
+    strides = _strides(nl)
+    ids = jnp.sum(coords * strides, axis=-1)
     order = jnp.argsort(ids)
     sorted_ids = ids[order]
     start = jnp.searchsorted(sorted_ids, jnp.arange(n_cells))
@@ -146,11 +150,9 @@ def _build(nl, x):
     table = jnp.where(k[None, :] < counts[:, None], order[jnp.clip(slot, 0, n - 1)], n)  # n: empty
     cell_overflow = jnp.max(counts) > nl.cell_capacity
 
-    coords = _cell_coords(nl, x)
     offsets = jnp.asarray(list(itertools.product((-1, 0, 1), repeat=d)), jnp.int32)
     neighbour = coords[:, None, :] + offsets[None, :, :]  # (n, 3^d, d)
     inside = jnp.all((neighbour >= 0) & (neighbour < jnp.asarray(nl.cells)), axis=-1)
-    strides = jnp.asarray(np.cumprod((1,) + nl.cells[:-1]))
     cell = jnp.sum(jnp.clip(neighbour, 0, jnp.asarray(nl.cells) - 1) * strides, axis=-1)
     cand = jnp.where(inside[..., None], table[cell], n).reshape(n, -1)  # (n, 3^d * cell_capacity)
     i = jnp.broadcast_to(jnp.arange(n)[:, None], cand.shape)

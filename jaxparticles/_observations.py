@@ -11,6 +11,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._particles import Particles
 from ._simulate import simulate
+from ._system import System
 from ._validation import as_float, concrete
 
 
@@ -131,7 +132,7 @@ def trajectory_loss(
 
     if not observed.batched:
         if particles is None:
-            return lambda model: one(_system_of(model), _particles_of(model), observed.x, observed.v)
+            return lambda model: one(*_split(model), observed.x, observed.v)
         if not isinstance(particles, Particles):
             raise ValueError("trajectory_loss: for one observed trajectory pass one Particles (or None to train it)")
         _check_particles(particles, observed.x.shape[-2:], "particles")
@@ -165,16 +166,10 @@ def trajectory_loss(
     return batched
 
 
-def _system_of(model):
-    from ._system import System
-
+def _split(model):
     if not (isinstance(model, tuple) and len(model) == 2 and isinstance(model[0], System) and isinstance(model[1], Particles)):
         raise ValueError("trajectory_loss: with particles=None the model must be a pair (system, particles)")
-    return model[0]
-
-
-def _particles_of(model):
-    return model[1]
+    return model
 
 
 def _check_particles(p, shape, name):

@@ -5,7 +5,7 @@ from jaxtyping import Array, Float, Int
 
 from .._neighbors import NeighborList
 from .._numerics import safe_norm, safe_unit
-from .._validation import as_float
+from .._validation import as_float, concrete
 from .base import AbstractPairInteraction
 
 
@@ -44,7 +44,7 @@ class SoftSpheres(AbstractPairInteraction):
         for name in ("radius", "stiffness", "damping"):
             if getattr(self, name).shape != ():
                 raise ValueError(f"SoftSpheres.{name}: expected a scalar, got shape {getattr(self, name).shape}")
-        if float(2 * self.radius) > neighbors.cutoff + neighbors.skin + 1e-12 and not _traced(self.radius):
+        if float(2 * self.radius) > neighbors.cutoff + neighbors.skin + 1e-12 and concrete(radius) is not None:
             raise ValueError(f"SoftSpheres.radius: the neighbour list's cutoff {neighbors.cutoff} is shorter than the "
                              f"contact distance 2 * radius = {2 * float(self.radius)}; build it with cutoff >= 2 * radius")
         self.neighbors = neighbors
@@ -69,8 +69,3 @@ class SoftSpheres(AbstractPairInteraction):
         touching = (safe_norm(l) < 2 * self.radius) & self.neighbors.mask
         return jnp.where(touching, 0.5 * self.damping * jnp.sum(l_dot * safe_unit(l), axis=-1) ** 2, 0.0)
 
-
-def _traced(a) -> bool:
-    from .._validation import concrete
-
-    return concrete(a) is None
