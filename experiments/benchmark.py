@@ -34,9 +34,9 @@ from _timing import best_time, peak_mib
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
 
 
-def build(side):
+def build(side, layout="pairs"):
     p, system = jp.scenes.cloth(nx=side, ny=side, size=1.0, mass=1e-3 * side * side, stiffness=KS,
-                                damping=KD, shear=True, bend=True, drag=DRAG)
+                                damping=KD, shear=True, bend=True, drag=DRAG, layout=layout)
     ground = jp.Plane(jnp.array([0.0, 0.0, -0.9]), jnp.array([0.0, 0.0, 1.0]), stiffness=KG)
     return p, jp.System(system.forces, colliders=[ground])
 

@@ -28,6 +28,7 @@ from ._forces.base import (
     AbstractDirectForce as AbstractDirectForce,
     AbstractDissipation as AbstractDissipation,
     AbstractForce as AbstractForce,
+    AbstractGridInteraction as AbstractGridInteraction,
     AbstractPairInteraction as AbstractPairInteraction,
     AbstractPotential as AbstractPotential,
 )
@@ -36,6 +37,7 @@ from ._forces.constraint import Coincidence as Coincidence, Constraint as Constr
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential
 from ._forces.gravity import Gravity as Gravity
+from ._forces.grid_springs import GridSprings as GridSprings
 from ._forces.springs import Springs as Springs
 from ._neighbors import NeighborList as NeighborList, neighbor_list as neighbor_list
 from ._numerics import safe_norm as safe_norm

@@ -5,7 +5,15 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
-from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPairInteraction, AbstractPotential
+from ._forces.base import (
+    AbstractDirectForce,
+    AbstractDissipation,
+    AbstractForce,
+    AbstractGridInteraction,
+    AbstractPairInteraction,
+    AbstractPotential,
+    grid_region,
+)
 from ._forces.field import ForceField
 from ._particles import Particles
 
@@ -96,7 +104,8 @@ class System(eqx.Module):
 
     def _force(self, x, v, m, t):
         pair = [g for g in self._all if isinstance(g, AbstractPairInteraction)]
-        rest = [g for g in self._all if not isinstance(g, AbstractPairInteraction)]
+        grid = [g for g in self._all if isinstance(g, AbstractGridInteraction)]
+        rest = [g for g in self._all if not isinstance(g, (AbstractPairInteraction, AbstractGridInteraction))]
         f = jnp.zeros_like(x)
         if any(isinstance(g, AbstractPotential) for g in rest):
             potential = lambda x: sum(g.potential_energy(x, m, t) for g in rest if isinstance(g, AbstractPotential))
@@ -109,6 +118,8 @@ class System(eqx.Module):
                 f = f + g.direct_force(x, v, m, t)
         for g in pair:
             f = f + _pair_force(g, x, v, t)
+        for g in grid:
+            f = f + _grid_force(g, x, v, t)
         return f
 
     # -- public ---------------------------------------------------------------------------------
@@ -167,3 +178,20 @@ def _pair_force(g, x, v, t):
     n = x.shape[0]
     # Two scalar segment sums per component (faster here than one over the concatenated ends).
     return jnp.stack([jax.ops.segment_sum(grad_l[:, k], j, n) - jax.ops.segment_sum(grad_l[:, k], i, n) for k in range(x.shape[1])], axis=1)
+
+
+def _grid_force(g, x, v, t):
+    """`-∂(U + D)/∂(x, v)` of a grid interaction: per-pair gradients with respect to each pair's
+    own separation, added into the two shifted slices of a `(d, *shape)` force grid (in place),
+    then back to `(N, d)`. (`jax.grad` of the slices themselves gives a sum of pads, which
+    XLA:CPU fused into one slow loop: 3-5x slower.)"""
+    X, V = g.to_grid(x), g.to_grid(v)
+    F = jnp.zeros_like(X)
+    damped = is_velocity_dependent(g)
+    for k, (off, l, l_dot) in enumerate(zip(g.offsets, g.separations(X), g.separations(V))):
+        grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(k, l, t)))(l)
+        if damped:
+            grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(k, l, l_dot, t)))(l_dot)
+        a, b = grid_region(g.shape, off)
+        F = F.at[(slice(None),) + a].add(-grad_l).at[(slice(None),) + b].add(grad_l)
+    return F.reshape(x.shape[1], x.shape[0]).T

@@ -12,6 +12,7 @@ import numpy as np
 
 from ._forces.drag import Drag
 from ._forces.gravity import Gravity
+from ._forces.grid_springs import GridSprings
 from ._forces.springs import Springs
 from ._particles import Particles
 from ._system import System
@@ -21,6 +22,11 @@ def _gravity(dim: int, g: float):
     vec = np.zeros(dim)
     vec[-1] = -g  # "down" is the last axis: y in 2-D, z in 3-D
     return Gravity(jnp.asarray(vec))
+
+
+def _check_layout(layout, scene):
+    if layout not in ("pairs", "grid"):
+        raise ValueError(f"{scene}: layout must be 'pairs' (Springs) or 'grid' (GridSprings), got {layout!r}")
 
 
 def rope(
@@ -68,6 +74,7 @@ def cloth(
     bend: bool = False,
     drag: float = 0.0,
     gravity: float = 9.81,
+    layout: str = "pairs",
 ):
     """A square 3-D cloth of `nx * ny` particles (total `mass`) in the vertical x–z plane,
     hung from its two top corners, with structural springs (and shear diagonals and bend springs
@@ -75,9 +82,14 @@ def cloth(
 
     Particle `(i, j)` (column `i` along x, row `j` down from the top) has index `j * nx + i`.
     Returns `(Particles, System)` with forces `(Gravity, Springs[, Drag])`.
+
+    `layout="grid"` declares the regular grid: the springs are one
+    [`jaxparticles.GridSprings`][] of shape `(ny, nx)` instead of `Springs` — the same energy and
+    forces, evaluated as a stencil of shifted slices (no gather/scatter; several times faster).
     """
     if nx < 2 or ny < 2:
         raise ValueError(f"cloth: nx and ny must be >= 2, got {nx}, {ny}")
+    _check_layout(layout, "cloth")
     h = size / (max(nx, ny) - 1)
     i, j = np.meshgrid(np.arange(nx), np.arange(ny))
     x = np.stack([i.ravel() * h, np.zeros(nx * ny), -j.ravel() * h], axis=1)
@@ -87,9 +99,13 @@ def cloth(
         groups += [(idx[:-1, :-1], idx[1:, 1:]), (idx[:-1, 1:], idx[1:, :-1])]
     if bend:
         groups += [(idx[:, :-2], idx[:, 2:]), (idx[:-2, :], idx[2:, :])]
+    p = Particles(jnp.asarray(x), m=mass / (nx * ny), pinned=jnp.asarray([0, nx - 1]))
+    if layout == "grid":
+        offsets = [(0, 1), (1, 0)] + [(1, 1), (1, -1)] * shear + [(0, 2), (2, 0)] * bend  # (row, column)
+        springs = GridSprings.from_positions((ny, nx), offsets, x, stiffness, damping)
+        return p, System([_gravity(3, gravity), springs] + ([Drag(drag)] if drag else []))
     pairs = np.concatenate([np.stack([a.ravel(), b.ravel()], axis=1) for a, b in groups])
     rest = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
-    p = Particles(jnp.asarray(x), m=mass / (nx * ny), pinned=jnp.asarray([0, nx - 1]))
     forces = [_gravity(3, gravity), Springs(pairs, stiffness, damping, rest)]
     if drag:
         forces.append(Drag(drag))
@@ -113,16 +129,19 @@ def lattice(
     damping=1.0,
     origin=(0.0, 0.0, 0.0),
     gravity: float = 9.81,
+    layout: str = "pairs",
 ):
     """A 3-D soft body: an `nx * ny * nz` lattice of particles (total `mass`, kg) `spacing` m
     apart from `origin`, each joined to its 26 neighbours (edges, face and body diagonals) by
     damped springs at rest length, under gravity along -z; nothing pinned.
 
     Particle `(a, b, c)` has index `(c * ny + b) * nx + a`. Returns `(Particles, System)` with
-    forces `(Gravity, Springs)`.
+    forces `(Gravity, Springs)`; with `layout="grid"`, `(Gravity, GridSprings)` of shape
+    `(nz, ny, nx)` (the same forces as a stencil, see `cloth`).
     """
     if min(nx, ny, nz) < 2:
         raise ValueError(f"lattice: nx, ny and nz must be >= 2, got {nx}, {ny}, {nz}")
+    _check_layout(layout, "lattice")
     a, b, c = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
     grid = np.stack([a, b, c], -1).reshape(-1, 3)  # (a, b, c) per particle, in any order
     index = lambda g: (g[:, 2] * ny + g[:, 1]) * nx + g[:, 0]
@@ -136,8 +155,12 @@ def lattice(
         pairs.append(np.stack([index(grid[ok]), index(other[ok])], 1))
     pairs = np.concatenate(pairs)
     x = np.asarray(origin, float) + spacing * grid
-    rest = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
     p = Particles(jnp.asarray(x), m=mass / len(x))
+    if layout == "grid":
+        offsets = [tuple(int(o) for o in off[::-1]) for off in _LATTICE_OFFSETS]  # (c, b, a) axes
+        springs = GridSprings.from_positions((nz, ny, nx), offsets, x, stiffness, damping)
+        return p, System([_gravity(3, gravity), springs])
+    rest = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
     return p, System([_gravity(3, gravity), Springs(pairs, stiffness, damping, rest)])
 
 

@@ -75,3 +75,91 @@ def test_pair_path_is_finite_for_coincident_particles_and_zero_length_springs():
     assert np.all(np.isfinite(g))
     gk = jax.grad(lambda k: jnp.sum(jp.System([eqx.tree_at(lambda s: s.stiffness, springs, k)]).force(q) ** 2))(10.0)
     assert np.isfinite(gk)
+
+
+# -- the grid-stencil path ---------------------------------------------------------------------
+
+
+def test_grid_path_equals_minus_grad_of_the_total_energy_and_the_pair_path(x64):
+    # A cloth declared as a grid (GridSprings) with per-family stiffness (one family given per
+    # spring), damping, gravity, drag and a sphere: the system's force against the global
+    # gradient of the declared energy and dissipation, and against the same springs as pairs.
+    p, system = jp.scenes.cloth(nx=7, ny=6, shear=True, bend=True, drag=0.1, layout="grid")
+    grid = system.forces[1]
+    assert isinstance(grid, jp.GridSprings) and grid.shape == (6, 7)
+    ks = [50.0 + k for k in range(len(grid.offsets))]
+    ks[2] = 40.0 + jnp.arange(5 * 6.0).reshape(5, 6)  # the first shear family, per spring
+    grid = jp.GridSprings(grid.shape, grid.offsets, ks, 0.3, grid.rest_length)
+    sphere = jp.Sphere(jnp.array([0.5, 0.0, -0.5]), 0.3, stiffness=1e3, damping=1.0)
+    system = jp.System([system.forces[0], grid, system.forces[2]], colliders=[sphere])
+    q = _state(p, jax.random.key(3))
+    np.testing.assert_allclose(system.force(q), _energy_forces(system, q), rtol=1e-12, atol=1e-12)
+    as_pairs = jp.System([system.forces[0], grid.to_springs(), system.forces[2]], colliders=[sphere])
+    np.testing.assert_allclose(system.force(q), as_pairs.force(q), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(system.potential_energy(q), as_pairs.potential_energy(q), rtol=1e-13)
+    np.testing.assert_allclose(system.dissipation(q), as_pairs.dissipation(q), rtol=1e-13)
+    springs = grid.to_springs()
+    lecture = lecture_spring_forces(q.x, q.v, springs.pairs, springs.stiffness, springs.damping, springs.rest_length)
+    np.testing.assert_allclose(jp.System([grid]).force(q), lecture, rtol=1e-10, atol=1e-10)
+
+
+def test_grid_scenes_have_the_same_springs_as_the_pair_scenes():
+    for build, kw in ((jp.scenes.cloth, dict(nx=6, ny=4, shear=True, bend=True)), (jp.scenes.lattice, dict(nx=3, ny=4, nz=5))):
+        _, pairs = build(**kw)
+        _, grid = build(**kw, layout="grid")
+        springs = grid.forces[1].to_springs()
+        key = lambda pr: set(map(tuple, np.sort(np.asarray(pr), axis=1)))
+        assert key(springs.pairs) == key(pairs.forces[1].pairs)
+        np.testing.assert_array_equal(springs.pairs, pairs.forces[1].pairs)  # the same order, too
+        np.testing.assert_allclose(springs.rest_length, pairs.forces[1].rest_length, rtol=1e-6)
+
+
+def test_grid_path_gradients_match_the_global_gradient_path(x64):
+    p, system = jp.scenes.lattice(nx=2, ny=3, nz=3, layout="grid")
+    q = _state(p, jax.random.key(4), scale=0.02)
+    g = system.forces[1]
+    build = lambda theta: jp.System([system.forces[0], jp.GridSprings(g.shape, g.offsets, theta[0], theta[1], g.rest_length)])
+
+    theta = jnp.array([300.0, 0.7])
+    fast = lambda theta: jnp.sum(build(theta).force(q) ** 2)
+    reference = lambda theta: jnp.sum(_energy_forces(build(theta), q) ** 2)
+    jit = lambda d, f, *a: jax.jit(d(f, *a))  # compiled: op-by-op Jacobians of 13 offsets are slow
+    np.testing.assert_allclose(jit(jax.grad, fast)(theta), jit(jax.grad, reference)(theta), rtol=1e-11)
+    np.testing.assert_allclose(jit(jax.jacfwd, fast)(theta), jit(jax.jacfwd, reference)(theta), rtol=1e-11)
+    state_force = lambda x, v: system.force(jp.Particles(x, v, q.m, q.pinned))
+    state_reference = lambda x, v: _energy_forces(system, jp.Particles(x, v, q.m, q.pinned))
+    for argnum in (0, 1):
+        expected = jit(jax.jacfwd, state_reference, argnum)(q.x, q.v)
+        np.testing.assert_allclose(jit(jax.jacfwd, state_force, argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(jit(jax.jacrev, state_force, argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+
+
+def test_grid_path_is_finite_for_coincident_nodes():
+    # A 1x3 grid whose first two nodes coincide: zero-length springs (rest 0) and a collapsed
+    # spring of rest length 0.5; forces and their gradients stay finite.
+    x = jnp.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]])
+    v = jnp.array([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+    springs = jp.GridSprings((1, 3), [(0, 1), (0, 2)], 10.0, 0.5, [jnp.array([[0.5, 1.0]]), 0.0])
+    system = jp.System([springs])
+    assert np.all(np.isfinite(system.force(jp.Particles(x, v))))
+    g = jax.jit(jax.grad(lambda x: jnp.sum(system.force(jp.Particles(x, v)) ** 2)))(x)
+    assert np.all(np.isfinite(g))
+
+
+def test_grid_springs_reject_bad_input():
+    import pytest
+
+    with pytest.raises(ValueError, match="GridSprings.offsets\\[0\\]"):
+        jp.GridSprings((3, 3), [(0, 0)], 1.0)
+    with pytest.raises(ValueError, match="GridSprings.offsets\\[1\\]"):
+        jp.GridSprings((3, 3), [(0, 1), (1,)], 1.0)
+    with pytest.raises(ValueError, match="reaches past"):
+        jp.GridSprings((3, 3), [(0, 3)], 1.0)
+    with pytest.raises(ValueError, match="GridSprings.stiffness\\[0\\].*region shape \\(3, 2\\)"):
+        jp.GridSprings((3, 3), [(0, 1)], [jnp.ones((3, 3))])
+    with pytest.raises(ValueError, match="GridSprings.damping"):
+        jp.GridSprings((3, 3), [(0, 1)], 1.0, damping=-1.0)
+    with pytest.raises(ValueError, match="GridSprings.shape.*9 particles, got 8"):
+        jp.System([jp.GridSprings((3, 3), [(0, 1)], 1.0)]).force(jp.Particles(jnp.zeros((8, 2))))
+    with pytest.raises(ValueError, match="layout"):
+        jp.scenes.cloth(layout="csr")

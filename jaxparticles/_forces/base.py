@@ -92,6 +92,69 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
         return jnp.sum(self.pair_dissipation(self.separations(x), self.separations(v), t))
 
 
+def grid_region(shape, offset):
+    """Slices `(a, b)` of a grid of `shape` such that `grid[a]` holds every node whose neighbour
+    at `offset` exists and `grid[b]` those neighbours, in the same order."""
+    a, b = [], []
+    for n, o in zip(shape, offset):
+        a.append(slice(0, n - o) if o >= 0 else slice(-o, n))
+        b.append(slice(o, n) if o >= 0 else slice(0, n + o))
+    return tuple(a), tuple(b)
+
+
+def grid_region_shape(shape, offset) -> tuple[int, ...]:
+    """Shape of the region of nodes of a grid of `shape` whose neighbour at `offset` exists."""
+    return tuple(n - abs(o) for n, o in zip(shape, offset))
+
+
+class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
+    r"""A pair force among particles laid out on a regular grid of `shape` (particle `p` at node
+    `np.unravel_index(p, shape)`, C order), between every node `q` and its neighbour `q + o` for
+    each of a few fixed grid `offsets` (a cloth's structural, shear and bend springs).
+
+    Like [`jaxparticles.AbstractPairInteraction`][], a subclass gives the energy and
+    dissipation *per pair*, here per offset family `k` on the grid of separations
+    $l = x_q - x_{q + o_k}$ of shape `(d, *region)` (components first); the totals remain the
+    source of truth. [`jaxparticles.System`][] takes each pair's gradient with respect to its own
+    separation and adds it back into shifted slices of a force grid — a stencil, with no index
+    arrays, gathers or scatters.
+    """
+
+    shape: eqx.AbstractVar[tuple[int, ...]]
+    offsets: eqx.AbstractVar[tuple[tuple[int, ...], ...]]
+
+    @abc.abstractmethod
+    def pair_energy(self, k: int, l: Float[Array, "d *region"], t: Scalar) -> Float[Array, "*region"]:
+        """Energy (J) of each pair of offset family `k`, given separations `l` `(d, *region)` (m)."""
+
+    def pair_dissipation(self, k: int, l: Float[Array, "d *region"], l_dot: Float[Array, "d *region"], t: Scalar) -> Float[Array, "*region"]:
+        """Dissipation (W/2) of each pair of family `k`, given separations and relative
+        velocities `(d, *region)`. Default: none."""
+        del k, l_dot, t
+        return jnp.zeros(l.shape[1:], l.dtype)
+
+    def to_grid(self, x: Float[Array, "N d"]) -> Float[Array, "d *shape"]:
+        """`(N, d)` particle values as a grid of components `(d, *shape)`."""
+        return x.T.reshape(x.shape[-1], *self.shape)
+
+    def separations(self, X: Float[Array, "d *shape"]) -> list[Float[Array, "d *region"]]:
+        """`X[q] - X[q + o]` over each offset family's region, one array per offset."""
+        out = []
+        for off in self.offsets:
+            a, b = grid_region(self.shape, off)
+            out.append(X[(slice(None),) + a] - X[(slice(None),) + b])
+        return out
+
+    def potential_energy(self, x, m, t):
+        del m
+        return sum((jnp.sum(self.pair_energy(k, l, t)) for k, l in enumerate(self.separations(self.to_grid(x)))), jnp.zeros((), x.dtype))
+
+    def dissipation(self, x, v, m, t):
+        del m
+        pairs = zip(self.separations(self.to_grid(x)), self.separations(self.to_grid(v)))
+        return sum((jnp.sum(self.pair_dissipation(k, l, l_dot, t)) for k, (l, l_dot) in enumerate(pairs)), jnp.zeros((), x.dtype))
+
+
 class _StaticFn(eqx.Module):
     """Holds a plain Python function as static data, so a `System` containing it stays a pytree
     of arrays only (`jax.jit`/`jax.grad` accept it). A user function that is itself an
