@@ -9,7 +9,12 @@ in particle-steps per second at steady state (100 steps per compiled call, best 
   naive derivation, a row scatter);
 - `JAX, hand-written forces`: the lecture's force law written out, one scalar `segment_sum`
   per component, in a `lax.scan`;
-- `numpy`: vectorised, `np.bincount` scatters (10 steps per call).
+- `numpy`: vectorised, `np.bincount` scatters (10 steps per call);
+- `jaxparticles ... GridSprings`: the same cloth declared as a grid (`layout="grid"`): the
+  stencil path, no gather/scatter;
+- `plain C -O3, one thread` (`baselines/cloth.c`, built with the system's `cc`) and
+  `NVIDIA Warp, CPU kernels` (when `warp-lang` is installed: `pip install -e ".[bench]"`);
+  their final positions are checked against the hand-written JAX rollout.
 
 Then the gradient of a 100-step rollout's loss with respect to (stiffness, damping), as a ratio
 to the forward pass, and XLA's peak memory of the compiled gradient, for `jp.simulate` with
@@ -17,7 +22,7 @@ diffrax's default adjoint and with a checkpoint per step, and for the hand-writt
 `jax.checkpoint` on each step.
 
     python experiments/benchmark.py                  # 1k, 16k, 262k particles
-    python experiments/benchmark.py --sides 32 128
+    python experiments/benchmark.py --sides 32 128 --no-gradients
 """
 
 import argparse
@@ -30,6 +35,7 @@ import numpy as np
 
 import jaxparticles as jp
 from _timing import best_time, peak_mib
+from baselines import native
 
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
 
@@ -105,59 +111,97 @@ def numpy_rollout(p, springs):
     return run
 
 
+def native_rollouts(p, springs):
+    """The C and Warp baselines that are available here, by name."""
+    kw = dict(dt=DT, ks=KS, kd=KD, drag=DRAG, kg=KG, ground=-0.9, g=9.81)
+    inv_m = np.asarray(p.free / p.m)
+    args = (np.asarray(springs.pairs), np.asarray(springs.rest_length), np.asarray(p.m), inv_m)
+    runs = {"plain C -O3, one thread": native.c_rollout(*args, **kw), "NVIDIA Warp, CPU kernels": native.warp_rollout(*args, **kw)}
+    return {name: run for name, run in runs.items() if run is not None}
+
+
+def time_native(run, p, steps):
+    """Best of 3 wall times of `steps` steps, after a warm-up call; and the final positions."""
+    x0, v0 = np.asarray(p.x), np.asarray(p.v)
+    x, _ = run(x0, v0, steps)
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        run(x0, v0, steps)
+        best = min(best, time.perf_counter() - t)
+    return best, x
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sides", type=int, nargs="+", default=[32, 128, 512], help="cloth side: n = side^2 particles")
+    ap.add_argument("--no-gradients", action="store_true", help="forward rows only")
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; XLA defaults: {jp.XLA_DEFAULTS}; float32, dt={DT}, {STEPS} steps per call\n")
-    rows, grads = [], []
     for side in args.sides:
         p, system = build(side)
+        _, grid_system = build(side, layout="grid")
         springs = system.forces[1]
         n = p.n
         theta = (jnp.asarray(KS), jnp.asarray(KD))
 
-        def with_params(ks, kd):
-            return jp.System([system.forces[0], jp.Springs(springs.pairs, ks, kd, springs.rest_length), system.forces[2]], system.colliders)
+        def with_params(ks, kd, grid=False):
+            s = grid_system if grid else system
+            g = s.forces[1]
+            g = jp.GridSprings(g.shape, g.offsets, ks, kd, g.rest_length) if grid else jp.Springs(g.pairs, ks, kd, g.rest_length)
+            return jp.System([s.forces[0], g, s.forces[2]], s.colliders)
 
-        def ours(ks, kd, adjoint=None):
-            return jp.simulate(with_params(ks, kd), p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
+        def ours(ks, kd, adjoint=None, grid=False):
+            return jp.simulate(with_params(ks, kd, grid), p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
 
         fwd = {
-            "jaxparticles simulate (energy-derived)": jax.jit(ours),
+            "jaxparticles simulate, Springs (pairs)": jax.jit(ours),
+            "jaxparticles simulate, GridSprings (grid)": jax.jit(lambda ks, kd: ours(ks, kd, grid=True)),
             "JAX, -grad of summed energy (naive)": jax.jit(hand_rollout(p, springs, naive=True)),
             "JAX, hand-written forces": jax.jit(hand_rollout(p, springs)),
         }
-        t_ref = None
+        rows = {}
         for name, f in fwd.items():
-            t = best_time(f, *theta)
-            t_ref = t if name.startswith("JAX, hand") else t_ref
-            rows.append((name, n, n * STEPS / t, t))
+            rows[name] = best_time(f, *theta)
+        reference = np.asarray(fwd["JAX, hand-written forces"](*theta))
         np_steps = 10
         run_np = numpy_rollout(p, springs)
-        x0, v0 = np.asarray(p.x), np.asarray(p.v)
-        run_np(x0, v0, 1)
+        run_np(np.asarray(p.x), np.asarray(p.v), 1)
         t = time.perf_counter()
-        run_np(x0, v0, np_steps)
-        t_np = time.perf_counter() - t
-        rows.append(("numpy, vectorised (bincount)", n, n * np_steps / t_np, t_np * STEPS / np_steps))
-        for name, _, rate, t in rows[-4:]:
-            print(f"{name:<42}{n:>8} particles {rate / 1e6:>8.2f} M particle-steps/s   {t_ref / t:>5.2f}x hand-written", flush=True)
+        run_np(np.asarray(p.x), np.asarray(p.v), np_steps)
+        rows["numpy, vectorised (bincount)"] = (time.perf_counter() - t) * STEPS / np_steps
+        for name, run in native_rollouts(p, springs).items():
+            rows[name], x = time_native(run, p, STEPS)
+            err = np.max(np.abs(x - reference))
+            # float32 rounding, amplified by the cloth hitting the stiff ground, leaves ~1e-2 m
+            assert err < 0.03, f"{name}: final positions differ from the JAX baseline by {err:.2e} m"
+        t_ref = rows["JAX, hand-written forces"]
+        for name, t in rows.items():
+            print(f"{name:<44}{n:>8} particles {n * STEPS / t / 1e6:>8.2f} M particle-steps/s   {t_ref / t:>5.2f}x hand-written", flush=True)
+        if args.no_gradients:
+            print()
+            continue
 
         target = p.x + 0.01
-        loss_ours = lambda th, adjoint=None: jnp.mean((ours(th[0], th[1], adjoint) - target) ** 2)
+        loss_ours = lambda th, adjoint=None, grid=False: jnp.mean((ours(th[0], th[1], adjoint, grid) - target) ** 2)
         hand = hand_rollout(p, springs, remat=True)
         loss_hand = lambda th: jnp.mean((hand(th[0], th[1]) - target) ** 2)
         th = jnp.stack(theta)
-        t_fwd_ours, t_fwd_hand = best_time(jax.jit(lambda th: loss_ours(th)), th), best_time(jax.jit(loss_hand), th)
-        for name, g, t_fwd in (
-            ("jaxparticles, default adjoint", jax.jit(jax.grad(loss_ours)), t_fwd_ours),
-            ("jaxparticles, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)))), t_fwd_ours),
-            ("JAX hand-written scan, checkpoint per step", jax.jit(jax.grad(loss_hand)), t_fwd_hand),
+        t_fwd = {
+            "pairs": best_time(jax.jit(lambda th: loss_ours(th)), th),
+            "grid": best_time(jax.jit(lambda th: loss_ours(th, grid=True)), th),
+            "hand": best_time(jax.jit(loss_hand), th),
+        }
+        every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
+        for name, g, base in (
+            ("jaxparticles pairs, default adjoint", jax.jit(jax.grad(loss_ours)), "pairs"),
+            ("jaxparticles pairs, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, every_step))), "pairs"),
+            ("jaxparticles grid, default adjoint", jax.jit(jax.grad(lambda th: loss_ours(th, grid=True))), "grid"),
+            ("jaxparticles grid, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, every_step, grid=True))), "grid"),
+            ("JAX hand-written scan, checkpoint per step", jax.jit(jax.grad(loss_hand)), "hand"),
         ):
             t = best_time(g, th)
-            grads.append((name, n, t / t_fwd, peak_mib(g.lower(th).compile())))
-            print(f"{'gradient: ' + name:<42}{n:>8} particles {t / t_fwd:>8.2f}x forward   peak {grads[-1][3]:>9.1f} MiB", flush=True)
+            print(f"{'gradient: ' + name:<54}{n:>8} particles {t / t_fwd[base]:>6.2f}x forward   peak {peak_mib(g.lower(th).compile()):>9.1f} MiB", flush=True)
         print()
 
 
