@@ -36,6 +36,7 @@ from ._forces.contact import SoftSpheres as SoftSpheres
 from ._forces.constraint import Coincidence as Coincidence, Constraint as Constraint, Distance as Distance
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential
+from ._forces.mouse import MouseSpring as MouseSpring
 from ._forces.gravity import Gravity as Gravity
 from ._forces.grid_springs import GridSprings as GridSprings
 from ._forces.springs import Springs as Springs

@@ -1,0 +1,309 @@
+"""An interactive window: the simulation runs live and the mouse pulls particles around.
+
+    python -m jaxparticles.interactive                 # a hanging rope
+    python -m jaxparticles.interactive --scene cloth   # a 32 x 32 cloth (1024 particles)
+    python -m jaxparticles.interactive --scene cloud   # 1000 particles bouncing in a box
+
+Press on a particle and drag: a [`jaxparticles.MouseSpring`][] pulls it toward the pointer;
+release to let go. Keys: space pauses, `r` resets, `g` toggles gravity. The frame rate is shown
+in the corner. One compiled step function advances every frame: the mouse spring's anchor,
+particle and on/off switch, and the gravity switch, are its dynamic inputs, so nothing is
+re-traced while dragging.
+
+The window is a matplotlib figure; [`jaxparticles.interactive.InteractiveSimulation`][] can be
+driven without a screen (Agg backend) by sending it matplotlib events, as the tests do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import scenes
+from ._colliders.shapes import Box, Plane
+from ._forces.gravity import Gravity
+from ._forces.mouse import MouseSpring
+from ._particles import Particles
+from ._simulate import simulate
+from ._system import System
+
+SCENES = ("rope", "cloth", "cloud")
+
+
+def scene(name: str):
+    """The interactive scenes: `(particles, system, dt)` for "rope", "cloth" or "cloud"."""
+    if name == "rope":
+        p, system = scenes.rope(n=30, length=1.5, mass=0.3, stiffness=2000.0, damping=0.5, drag=0.02)
+        ground = Plane(jnp.array([0.0, -1.6]), jnp.array([0.0, 1.0]), stiffness=2e3, damping=5.0, friction=0.3)
+        return p, System(system.forces, colliders=[ground]), 1e-3
+    if name == "cloth":
+        p, system = scenes.cloth(nx=32, ny=32, size=1.0, mass=1.0, stiffness=50.0, damping=0.02, shear=True,
+                                 drag=0.01, layout="grid")
+        ground = Plane(jnp.array([0.0, 0.0, -1.3]), jnp.array([0.0, 0.0, 1.0]), stiffness=1e3, damping=2.0)
+        return p, System(system.forces, colliders=[ground]), 1e-3
+    if name == "cloud":
+        p, system = scenes.cloud(n=1000, radius=0.4, mass=1.0, center=(0.0, 0.3), speed=2.0, dim=2)
+        box = Box(jnp.array([0.0, 0.0]), jnp.array([1.0, 1.0]), inside=True, stiffness=2e3, damping=0.5)
+        return p, System(system.forces, colliders=[box]), 1e-3
+    raise ValueError(f"interactive: scene must be one of {SCENES}, got {name!r}")
+
+
+TRACES = [0]  # how often the frame step has been traced (compiled): once per scene and frame length
+
+
+@eqx.filter_jit
+def _advance(system, mouse, gravity_on, particles, steps_dt):
+    """`steps_dt = (steps, dt)` is static; everything else is dynamic: one compilation serves
+    every frame, drag, release and gravity toggle."""
+    TRACES[0] += 1
+    steps, dt = steps_dt
+    forces = tuple(eqx.tree_at(lambda g: g.g, f, f.g * gravity_on) if isinstance(f, Gravity) else f for f in system.forces)
+    live = System(forces + (mouse,), system.colliders)
+    traj = simulate(live, particles, t1=steps * dt, dt=dt)
+    return traj.x[-1], traj.v[-1]
+
+
+class InteractiveSimulation:
+    """A live simulation in a matplotlib figure, pulled with the mouse.
+
+    **Arguments:**
+
+    - `particles`, `system`: the scene ([`jaxparticles.Particles`][], [`jaxparticles.System`][]).
+    - `dt`: the time step (s).
+    - `fps`: frames per second aimed at; each frame advances `1/fps` s of simulated time (real
+        time when the machine keeps up). Default 30.
+    - `mouse_stiffness`, `mouse_damping`: the mouse spring's $k_s$ (N/m) and $k_d$ (N·s/m);
+        default: as stiff as the explicit step allows with margin, for the mean particle mass
+        `m`: `k_s = 0.5 m/dt²` (`ω dt ≈ 0.7`), `k_d = 0.2 m/dt`.
+    - `axes`: which two coordinates are shown, default `(0, d - 1)` (x–y in 2-D, x–z in 3-D:
+        "down" is the last axis); in 3-D the hidden coordinate of the anchor follows the particle.
+    - `figure`: an existing figure to draw into (default: a new one).
+    - `max_lines`: at most this many springs are drawn, the first ones (for the scenes' cloth,
+        the structural springs): drawing is what limits the frame rate. Default 2000.
+
+    Methods `press`, `move`, `release` take data coordinates (the same as the mouse events);
+    `advance()` runs one frame; `reset()`, `toggle_gravity()`, `toggle_pause()` are the keys.
+    """
+
+    def __init__(self, particles, system, dt=1e-3, fps=30, mouse_stiffness=None, mouse_damping=None, axes=None, figure=None, max_lines=2000):
+        import matplotlib.pyplot as plt
+
+        from . import viz
+
+        for key, keymap in (("g", "keymap.grid"), ("r", "keymap.home"), ("p", "keymap.pan")):
+            plt.rcParams[keymap] = [k for k in plt.rcParams[keymap] if k != key]
+        self.initial = particles
+        self.particles = particles
+        self.system = system
+        self.dim = particles.x.shape[1]
+        self.axes_shown = tuple(axes) if axes is not None else (0, self.dim - 1)
+        self.steps = max(1, int(round(1.0 / (fps * dt))))
+        self.dt = float(dt)
+        m = float(np.mean(np.asarray(particles.m)))
+        self.mouse = MouseSpring(self.dim, 0.5 * m / dt**2 if mouse_stiffness is None else mouse_stiffness,
+                                 0.2 * m / dt if mouse_damping is None else mouse_damping)
+        self.gravity_on = jnp.asarray(1.0, particles.x.dtype)
+        self.paused = False
+        self.grabbed: int | None = None
+        self.frame_times: list[float] = []
+
+        self.figure = figure if figure is not None else plt.figure(figsize=(6, 6))
+        self.ax = self.figure.add_subplot()
+        x = np.asarray(particles.x)
+        self._pairs = viz.spring_pairs(system)[:max_lines]
+        lo, hi = viz._limits(x[None][..., list(self.axes_shown)], margin=0.5)
+        viz._draw_colliders(self.ax, self._view_system(), lo, hi)
+        self.points, self.lines = viz.plot_frame(self.ax, x[:, list(self.axes_shown)], self._pairs)
+        (self.pointer_line,) = self.ax.plot([], [], "r-", lw=1.5)
+        self.ax.set_xlim(lo[0], hi[0])
+        self.ax.set_ylim(lo[1], hi[1])
+        self.ax.set_aspect("equal")
+        self.text = self.ax.text(0.02, 0.98, "", transform=self.ax.transAxes, va="top", family="monospace")
+        self.ax.set_title("drag a particle · space: pause · r: reset · g: gravity")
+        self._dynamic = (self.points, self.lines, self.pointer_line, self.text)
+        for a in self._dynamic:
+            a.set_animated(True)  # drawn by blitting over a saved background (see `frame`)
+        self._background = None
+        canvas = self.figure.canvas
+        canvas.mpl_connect("draw_event", self._on_draw)
+        canvas.mpl_connect("button_press_event", self._on_press)
+        canvas.mpl_connect("motion_notify_event", self._on_motion)
+        canvas.mpl_connect("button_release_event", self._on_release)
+        canvas.mpl_connect("key_press_event", self._on_key)
+        self._timer = None
+
+    def _view_system(self):
+        """The colliders as seen in the shown plane (for drawing; 2-D scenes as they are)."""
+        if self.dim == 2:
+            return self.system
+        ax = list(self.axes_shown)
+        shown = []
+        for c in self.system.colliders:
+            if isinstance(c, Plane):
+                shown.append(Plane(c.point[jnp.array(ax)], c.normal_vector[jnp.array(ax)] + 1e-12))
+        return System((), shown)
+
+    # -- interaction ------------------------------------------------------------------------
+
+    def _anchor(self, xdata, ydata):
+        a = np.array(self.particles.x[self.grabbed] if self.grabbed is not None else np.zeros(self.dim), float)
+        a[self.axes_shown[0]], a[self.axes_shown[1]] = xdata, ydata
+        return jnp.asarray(a, self.particles.x.dtype)
+
+    def press(self, xdata, ydata) -> int | None:
+        """Grab the particle nearest to `(xdata, ydata)` (within 5% of the view); returns its
+        index, or None when no particle is near."""
+        x = np.asarray(self.particles.x)[:, list(self.axes_shown)]
+        d = np.hypot(x[:, 0] - xdata, x[:, 1] - ydata)
+        i = int(np.argmin(d))
+        (x0, x1), (y0, y1) = self.ax.get_xlim(), self.ax.get_ylim()
+        if d[i] > 0.05 * max(x1 - x0, y1 - y0):
+            return None
+        self.grabbed = i
+        self.mouse = self.mouse.grab(i, self._anchor(xdata, ydata))
+        return i
+
+    def move(self, xdata, ydata) -> None:
+        """Move the pointer (the anchor of the mouse spring, while a particle is grabbed)."""
+        if self.grabbed is not None:
+            self.mouse = self.mouse.move(self._anchor(xdata, ydata))
+
+    def release(self) -> None:
+        """Let go of the grabbed particle."""
+        self.grabbed = None
+        self.mouse = self.mouse.release()
+
+    def reset(self) -> None:
+        """Back to the initial state (gravity and pause unchanged)."""
+        self.release()
+        self.particles = self.initial
+        self._draw()
+
+    def toggle_gravity(self) -> None:
+        self.gravity_on = 1.0 - self.gravity_on
+
+    def toggle_pause(self) -> None:
+        self.paused = not self.paused
+
+    def _on_press(self, event):
+        if event.inaxes is self.ax and event.button == 1:
+            self.press(event.xdata, event.ydata)
+
+    def _on_motion(self, event):
+        if event.inaxes is self.ax and event.xdata is not None:
+            self.move(event.xdata, event.ydata)
+
+    def _on_release(self, event):
+        if event.button == 1:
+            self.release()
+
+    def _on_key(self, event):
+        if event.key == " ":
+            self.toggle_pause()
+        elif event.key == "r":
+            self.reset()
+        elif event.key == "g":
+            self.toggle_gravity()
+
+    # -- the frame loop ---------------------------------------------------------------------
+
+    def advance(self) -> None:
+        """One frame: `1/fps` s of simulation (unless paused), then the drawing is updated."""
+        start = time.perf_counter()
+        if not self.paused:
+            x, v = _advance(self.system, self.mouse, self.gravity_on, self.particles, (self.steps, self.dt))
+            self.particles = Particles(x, v, self.particles.m, self.particles.pinned)
+        self._draw()
+        self.frame_times.append(time.perf_counter() - start)
+
+    @property
+    def fps(self) -> float:
+        """Frames per second over the last 30 frames (simulation + drawing + painting)."""
+        recent = self.frame_times[-30:]
+        return len(recent) / sum(recent) if recent else 0.0
+
+    def _draw(self):
+        from .viz import _set_frame_data
+
+        x = np.asarray(self.particles.x)[:, list(self.axes_shown)]
+        _set_frame_data(self.points, self.lines, x, self._pairs)
+        if self.grabbed is not None:
+            a = np.asarray(self.mouse.anchor)[list(self.axes_shown)]
+            self.pointer_line.set_data([x[self.grabbed, 0], a[0]], [x[self.grabbed, 1], a[1]])
+        else:
+            self.pointer_line.set_data([], [])
+        state = "paused" if self.paused else ("gravity on" if float(self.gravity_on) else "gravity off")
+        self.text.set_text(f"{self.fps:5.1f} fps  {self.initial.n} particles  {state}")
+
+    def _on_draw(self, event):
+        # A full redraw (first show, resize): keep the static part, to blit the rest over it.
+        self._background = self.figure.canvas.copy_from_bbox(self.figure.bbox)
+        for a in self._dynamic:
+            self.ax.draw_artist(a)
+
+    def frame(self) -> None:
+        """`advance()` and paint the figure (what the timer calls in a window): the moving
+        artists are blitted over the saved static background (a full redraw took ~100 ms)."""
+        start = time.perf_counter()
+        self.advance()
+        canvas = self.figure.canvas
+        if self._background is None:
+            canvas.draw()  # saves the background through `_on_draw`
+        else:
+            canvas.restore_region(self._background)
+            for a in self._dynamic:
+                self.ax.draw_artist(a)
+            canvas.blit(self.figure.bbox)
+        canvas.flush_events()
+        self.frame_times[-1] = time.perf_counter() - start
+
+    def savefig(self, path, **kwargs) -> None:
+        """Save the current frame, moving artists included, as an image (PNG, …)."""
+        for a in self._dynamic:
+            a.set_animated(False)
+        try:
+            self.figure.savefig(path, **kwargs)
+        finally:
+            for a in self._dynamic:
+                a.set_animated(True)
+            self._background = None
+
+    def run(self):
+        """Open the window and run until it is closed."""
+        import matplotlib.pyplot as plt
+
+        self._timer = self.figure.canvas.new_timer(interval=1)
+        self._timer.add_callback(self.frame)
+        self._timer.start()
+        plt.show()
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="jaxparticles: a live simulation pulled with the mouse")
+    ap.add_argument("--scene", choices=SCENES, default="rope")
+    ap.add_argument("--fps", type=int, default=30)
+    ap.add_argument("--frames", type=int, default=0, help="run this many frames without a window and print the frame rate (0: open the window)")
+    args = ap.parse_args(argv)
+    if args.frames:
+        import matplotlib
+
+        matplotlib.use("Agg")
+    p, system, dt = scene(args.scene)
+    sim = InteractiveSimulation(p, system, dt=dt, fps=args.fps)
+    if args.frames:
+        for _ in range(args.frames):
+            sim.frame()
+        steady = sim.frame_times[min(5, len(sim.frame_times) - 1):]  # past compilation
+        print(f"{args.scene}: {p.n} particles, {len(steady) / sum(steady):.1f} frames/s headless (Agg), "
+              f"{sim.steps} steps of {dt} s per frame")
+        return
+    sim.run()
+
+
+if __name__ == "__main__":
+    main()
