@@ -31,6 +31,7 @@ import numpy as np
 
 import jaxparticles as jp
 from _plotting import save, subplots
+from jaxparticles import viz
 
 MATERIALS = ("silk", "cotton", "denim")
 TRUE_STIFFNESS = (20.0, 40.0, 80.0)  # N/m
@@ -75,6 +76,7 @@ def main(argv=None):
     ap.add_argument("--spring-iterations", type=int, default=20, help="L-BFGS iterations of the per-spring stage")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tolerance", type=float, default=0.02, help="relative stiffness error that counts as a miss")
+    ap.add_argument("--animate", action="store_true", help="also save the fitted motion as an animated GIF (jaxparticles.viz)")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).parent / "out")
     args = ap.parse_args(argv)
     if args.per_spring:
@@ -146,6 +148,12 @@ def main(argv=None):
 
     motion = lambda system: jp.simulate(system, p, t1=args.t1, saveat=ts, **sim).x
     plot(args, p, result.losses, histories, np.asarray(ts), np.asarray(noisy), np.asarray(motion(result.model)), np.asarray(motion(guess)))
+    fitted_traj = jp.simulate(result.model, p, t1=args.t1, saveat=ts, **sim)
+    fig, _ = viz.plot_trajectory(fitted_traj, result.model, frame=len(ts) // 2, title="fitted cloth, t = %.2f s" % float(ts[len(ts) // 2]))
+    save(fig, args.out, "fit_spring_constants_cloth.png")
+    if args.animate:
+        viz.animate(fitted_traj, result.model, args.out / "fit_spring_constants.gif", fps=20)
+        print(f"animation saved to {args.out / 'fit_spring_constants.gif'}")
 
     missed = [name for name, e in zip(MATERIALS, stiffness_errors) if e > args.tolerance]
     if missed:

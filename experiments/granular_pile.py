@@ -22,6 +22,7 @@ import numpy as np
 
 import jaxparticles as jp
 from _plotting import save, subplots
+from jaxparticles import viz
 from _timing import best_time
 
 R, K = 0.01, 1000.0  # sphere radius (m), contact stiffness (N/m)
@@ -82,8 +83,8 @@ def pile(n, t1, out):
     print(f"  kinetic energy {ke:.3e} J, deepest overlap {overlap / R:.2f} R, contacts {len(i)}, "
           f"pile top z = {x[:, 2].max():.3f} m (floor at 0)")
     fig, ax = subplots(1, 2, figsize=(10, 4.5))
-    ax[0].scatter(x[:, 0], x[:, 2], s=1)
-    ax[0].set(xlabel="x (m)", ylabel="z (m)", title=f"pile at t = {t1} s (side view)", aspect="equal")
+    viz.plot_trajectory(x[:, [0, 2]], ax=ax[0], title=f"pile at t = {t1} s (side view)")
+    ax[0].set_ylabel("z (m)")
     ke_t = 0.5 * np.sum(np.asarray(p.m)[None, :, None] * np.asarray(traj.v) ** 2, axis=(1, 2))
     ax[1].semilogy(np.asarray(traj.ts), ke_t)
     ax[1].set(xlabel="t (s)", ylabel="kinetic energy (J)", title="settling")

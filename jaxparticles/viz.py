@@ -296,6 +296,7 @@ def animate(traj, system=None, path: str | pathlib.Path | None = None, *, fps: i
 
     anim = animation.FuncAnimation(fig, update, frames=frames, interval=1000 / fps, blit=False)
     if writer is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
         anim.save(str(path), writer=writer, dpi=dpi)
         plt.close(fig)
     return anim
