@@ -1,0 +1,55 @@
+"""Frame rate of the interactive window's scenes, headless (Agg), with a drag in progress.
+
+Each frame is what the window does: one compiled step of 1/30 s of simulation (mouse spring
+and gravity switch as dynamic inputs), then the moving artists blitted over the static
+background. A particle is grabbed and the pointer moved every frame, so the timing includes
+dragging. A real window adds the GUI toolkit's painting on top.
+
+    python experiments/interactive_fps.py
+    python experiments/interactive_fps.py --frames 300
+"""
+
+import argparse
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+
+from jaxparticles import interactive  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=150)
+    args = ap.parse_args(argv)
+    print(f"{'scene':<8}{'particles':>10}{'steps/frame':>13}{'step (ms)':>11}{'draw (ms)':>11}{'frames/s':>10}{'re-traces while dragging':>26}")
+    for name in interactive.SCENES:
+        p, system, dt = interactive.scene(name)
+        sim = interactive.InteractiveSimulation(p, system, dt=dt)
+        for _ in range(3):
+            sim.frame()  # compile, first draw
+        i = p.n - 1
+        start = np.asarray(sim.particles.x[i])[list(sim.axes_shown)]
+        sim.press(*start)
+        traces = interactive.TRACES[0]
+        step_times, frame_times = [], []
+        for k in range(args.frames):
+            sim.move(*(start + 0.3 * np.array([np.sin(k / 20), 1 - np.cos(k / 20)])))
+            t0 = time.perf_counter()
+            sim.frame()
+            frame_times.append(time.perf_counter() - t0)
+        # the step alone, for the split
+        for _ in range(30):
+            t0 = time.perf_counter()
+            x, _ = interactive._advance(sim.system, sim.mouse, sim.gravity_on, sim.particles, (sim.steps, sim.dt))
+            x.block_until_ready()
+            step_times.append(time.perf_counter() - t0)
+        step, frame = np.median(step_times), np.median(frame_times)
+        print(f"{name:<8}{p.n:>10}{sim.steps:>13}{step * 1e3:>11.1f}{(frame - step) * 1e3:>11.1f}{1 / frame:>10.1f}{interactive.TRACES[0] - traces:>26}")
+
+
+if __name__ == "__main__":
+    main()
