@@ -106,6 +106,8 @@ def simulate(
         system = System(forces=system.forces)
     y0 = (x0, particles.v)
     args = (particles.m, particles.free)
+    if throw:
+        system, y0, args = _check_cotangents((system, y0, args))
     terms = _terms(system, solver, particles)
     saveat = _saveat(saveat, t0, t1, x0.dtype)
     if max_steps is None:
@@ -234,3 +236,39 @@ def _error_if_kept_jvp(msgs, primals, tangents):
     keep = 1.0 + 0.0 * jax.lax.stop_gradient(checked.reshape(-1)[0])
     return checked, tx * keep.astype(tx.dtype)
 
+
+
+_NONFINITE_GRADIENT = (
+    "jaxparticles.simulate: the reverse-mode gradient became non-finite (NaN or inf) inside the "
+    "solve, while the motion itself is finite. Most often the sensitivities grow exponentially "
+    "over the horizon (chaotic or unstable linearised dynamics, e.g. compressed springs' "
+    "transverse modes) and overflow: use a shorter time window, float64 "
+    "(jax.config.update('jax_enable_x64', True)), or forward mode for a few parameters "
+    "(adjoint=diffrax.ForwardMode() with jax.jacfwd)."
+)
+
+
+def _check_cotangents(tree):
+    """The identity on `tree`, but in reverse mode the cotangent reaching each floating leaf is
+    checked to be finite (raising `_NONFINITE_GRADIENT`). Forward mode passes through unchanged."""
+    dynamic, static = eqx.partition(tree, eqx.is_inexact_array)
+    return eqx.combine(jax.tree.map(_cotangent_checked, dynamic), static)
+
+
+@jax.custom_jvp
+def _cotangent_checked(x):
+    return x
+
+
+@_cotangent_checked.defjvp
+def _cotangent_checked_jvp(primals, tangents):
+    # The tangent map is the identity, written as a linear solve whose *transpose* (what
+    # reverse mode runs) checks its input: the only place a cotangent can be inspected without
+    # a custom_vjp, which would break jax.jacfwd.
+    (x,), (t,) = primals, tangents
+
+    def transpose_solve(_, b):
+        return eqx.error_if(b, ~jnp.all(jnp.isfinite(b)), _NONFINITE_GRADIENT)
+
+    t = jax.lax.custom_linear_solve(lambda v: v, t, solve=lambda _, b: b, transpose_solve=transpose_solve)
+    return x, t

@@ -112,3 +112,22 @@ def test_jitted_gradient_of_a_long_fixed_step_rollout(x64):
     g = jax.jit(jax.grad(loss))(0.05)
     fd = (loss(0.05 + 1e-6) - loss(0.05 - 1e-6)) / 2e-6
     np.testing.assert_allclose(g, fd, rtol=1e-5)
+
+
+def test_an_overflowing_reverse_gradient_raises_instead_of_returning_nan():
+    # A bounded motion whose sensitivities explode: the force sin(1e20 x) stays in [-1, 1] but
+    # its derivative is 1e20, so the adjoint overflows float32 within a few steps. (A hanging
+    # cloth does the same over seconds: experiments/long_cloth_gradient.py.) The gradient must
+    # not come back as a silent NaN; with throw=False it is returned as a value.
+
+    field = jp.ForceField(lambda x, t: jnp.sin(1e20 * x))
+    p = jp.Particles(jnp.array([[0.1, 0.2]]))
+
+    def loss(x0, throw=True):
+        traj = jp.simulate(jp.System([field]), eqx.tree_at(lambda q: q.x, p, x0), t1=0.01, dt=1e-3, throw=throw)
+        return jnp.sum(traj.x[-1])
+
+    assert np.isfinite(float(loss(p.x)))
+    with pytest.raises(Exception, match="reverse-mode gradient became non-finite"):
+        jax.block_until_ready(jax.jit(jax.grad(loss))(p.x))
+    assert not np.all(np.isfinite(jax.jit(jax.grad(lambda x: loss(x, throw=False)))(p.x)))
