@@ -14,7 +14,7 @@ respect to (stiffness, damping) is taken through every step,
 Prints the forward and gradient wall times, XLA's planned peak memory of the compiled gradient
 (temporaries + arguments + outputs) and the process's peak resident memory (`ru_maxrss`), and
 whether the gradient is finite. (Found with this script: over more than ~3 s of motion the
-reverse-mode adjoint of this hanging cloth grows like e^(25 t) — the linearised transverse modes
+reverse-mode adjoint of this hanging cloth grows like e^(33 t) — the linearised transverse modes
 of compressed springs are unstable — and overflows float32 to NaN, while the forward-mode
 tangents along the two parameters stay finite; float64 keeps the reverse gradient finite for
 1e4 steps.)
