@@ -141,11 +141,14 @@ class InteractiveSimulation:
         """The colliders as seen in the shown plane (for drawing; 2-D scenes as they are)."""
         if self.dim == 2:
             return self.system
-        ax = list(self.axes_shown)
+        ax = np.array(self.axes_shown)
         shown = []
         for c in self.system.colliders:
-            if isinstance(c, Plane):
-                shown.append(Plane(c.point[jnp.array(ax)], c.normal_vector[jnp.array(ax)] + 1e-12))
+            # A plane seen edge-on is a line in the shown plane; one parallel to it is not drawn
+            # (nor, yet, are 3-D spheres and boxes).
+            n = np.asarray(c.normal_vector)[ax] if isinstance(c, Plane) else None
+            if n is not None and np.linalg.norm(n) > 1e-6:
+                shown.append(Plane(np.asarray(c.point)[ax], n))
         return System((), shown)
 
     # -- interaction ------------------------------------------------------------------------
