@@ -203,15 +203,14 @@ def energies(traj, system, particles=None):
     import jax
     import jax.numpy as jnp
 
-    from ._particles import Particles
+    from ._particles import Particles, kinetic_energy
 
     m = None if particles is None else particles.m
     ts = jnp.asarray(traj.ts)
 
     def one(t, x, v):
         p = Particles(x, v, m if m is not None else jnp.ones(x.shape[0], x.dtype))
-        ke = 0.5 * jnp.sum(p.m[:, None] * v * v)
-        return ke, system.potential_energy(p, t)
+        return kinetic_energy(p), system.potential_energy(p, t)
 
     ke, pe = jax.vmap(one)(ts, jnp.asarray(traj.x), jnp.asarray(traj.v))
     ke, pe = np.asarray(ke), np.asarray(pe)
