@@ -104,6 +104,10 @@ def simulate(
         if solver.colliders is None:
             solver = HardContactEuler(system.colliders, solver.distance_tol, solver.velocity_tol)
         system = System(forces=system.forces)
+    if isinstance(adjoint, (diffrax.RecursiveCheckpointAdjoint, diffrax.BacksolveAdjoint)):
+        # These adjoints have no forward mode anyway: pair forces may carry their faster,
+        # hand-organised reverse-mode rule (see System._for_reverse_mode).
+        system = system._for_reverse_mode()
     y0 = (x0, particles.v)
     args = (particles.m, particles.free)
     if throw:

@@ -1,5 +1,7 @@
 """A system: the forces and colliders acting on particles, and the one place forces are derived."""
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -49,6 +51,9 @@ class System(eqx.Module):
     # diffrax.BacksolveAdjoint (diffrax 0.7: `eqx.tree_at` on its solver state rejects `()`).
     _forces: tuple[AbstractForce, ...] | None
     _colliders: tuple[AbstractForce, ...] | None
+    # Whether pair forces carry the hand-organised reverse-mode rule (`_pair_force_reverse`):
+    # set by `simulate` for the reverse-only adjoints, never by users (it rules out jax.jvp).
+    _reverse_pairs: bool = eqx.field(static=True)
 
     def __init__(self, forces=(), colliders=()):
         forces = (forces,) if isinstance(forces, AbstractForce) else tuple(forces)
@@ -61,6 +66,16 @@ class System(eqx.Module):
                         f"got {type(f).__name__}"
                     )
         self._forces, self._colliders = forces or None, colliders or None
+        self._reverse_pairs = False
+
+    def _for_reverse_mode(self) -> "System":
+        """The same system, with pair forces whose reverse-mode derivative is organised by hand
+        (`_pair_force_reverse`): ~2x faster gradients through `simulate`, but no forward mode.
+        Only for solves whose adjoint is reverse-only anyway (`diffrax.RecursiveCheckpointAdjoint`,
+        `diffrax.BacksolveAdjoint`)."""
+        new = System(self.forces, self.colliders)
+        object.__setattr__(new, "_reverse_pairs", True)
+        return new
 
     @property
     def forces(self) -> tuple[AbstractForce, ...]:
@@ -117,9 +132,9 @@ class System(eqx.Module):
             if isinstance(g, AbstractDirectForce):
                 f = f + g.direct_force(x, v, m, t)
         for g in pair:
-            f = f + _pair_force(g, x, v, t)
+            f = f + (_pair_force_reverse(g, x, v, t) if self._reverse_pairs else _pair_force(g, x, v, t))
         for g in grid:
-            f = f + _grid_force(g, x, v, t)
+            f = f + (_grid_force_reverse(g, x, v, t) if self._reverse_pairs else _grid_force(g, x, v, t))
         return f
 
     # -- public ---------------------------------------------------------------------------------
@@ -167,17 +182,90 @@ class System(eqx.Module):
         return v, self.acceleration(t, x, v, m, free)
 
 
+def _pair_gradients(g, l, l_dot, t):
+    """Each pair's `∂(e + δ)/∂(l, l̇)` contribution to its force: `∂e/∂l + ∂δ/∂l̇`, `(S, d)`."""
+    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(l, t)))(l)
+    if is_velocity_dependent(g):
+        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(l, l_dot, t)))(l_dot)
+    return grad_l
+
+
+def _scatter_pairs(a, i, j, n):
+    """`f_j += a_s`, `f_i -= a_s` for every pair `s`: two scalar segment sums per component
+    (faster here than one over the concatenated ends, and far faster than a row scatter)."""
+    return jnp.stack([jax.ops.segment_sum(a[:, k], j, n) - jax.ops.segment_sum(a[:, k], i, n) for k in range(a.shape[1])], axis=1)
+
+
 def _pair_force(g, x, v, t):
     """`-∂(U + D)/∂(x, v)` of a pair interaction: per-pair gradients with respect to each pair's
     own separation and relative velocity, then scalar scatters per component."""
     i, j = g.pairs[:, 0], g.pairs[:, 1]
-    l, l_dot = x[i] - x[j], v[i] - v[j]
-    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(l, t)))(l)
-    if is_velocity_dependent(g):
-        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(l, l_dot, t)))(l_dot)
+    return _scatter_pairs(_pair_gradients(g, x[i] - x[j], v[i] - v[j], t), i, j, x.shape[0])
+
+
+def _with_reverse_rule(plain, pullback):
+    """`plain(g, x, v, t)` as a `jax.custom_vjp` whose reverse pass is
+    `pullback(arrays, static, x, v, t, c)` → cotangents of `(arrays, x, v, t)`, where `arrays`,
+    `static` partition the force `g` (its arrays are differentiated, integer ones get float0)."""
+
+    @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+    def rule(static, arrays, x, v, t):
+        return plain(eqx.combine(arrays, static), x, v, t)
+
+    def forward(static, arrays, x, v, t):
+        return rule(static, arrays, x, v, t), (arrays, x, v, t)
+
+    def backward(static, residuals, c):
+        arrays, x, v, t = residuals
+        return pullback(arrays, static, x, v, t, c)
+
+    rule.defvjp(forward, backward)
+
+    def apply(g, x, v, t):
+        arrays, static = eqx.partition(g, eqx.is_array)
+        return rule(static, arrays, x, v, t)
+
+    return apply
+
+
+def _pair_pullback(arrays, static, x, v, t, c):
+    g = eqx.combine(arrays, static)
+    i, j = g.pairs[:, 0], g.pairs[:, 1]
+    local = lambda arrays, l, l_dot, t: _pair_gradients(eqx.combine(arrays, static), l, l_dot, t)
+    _, pullback = jax.vjp(local, arrays, x[i] - x[j], v[i] - v[j], t)
+    c_arrays, c_l, c_l_dot, c_t = pullback(c[j] - c[i])
+    # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's scatter, negated).
     n = x.shape[0]
-    # Two scalar segment sums per component (faster here than one over the concatenated ends).
-    return jnp.stack([jax.ops.segment_sum(grad_l[:, k], j, n) - jax.ops.segment_sum(grad_l[:, k], i, n) for k in range(x.shape[1])], axis=1)
+    return c_arrays, -_scatter_pairs(c_l, i, j, n), -_scatter_pairs(c_l_dot, i, j, n), c_t
+
+
+_pair_force_reverse = _with_reverse_rule(_pair_force, _pair_pullback)
+_pair_force_reverse.__doc__ = """`_pair_force`, with its reverse-mode derivative organised by hand (`jax.custom_vjp`).
+
+The derivative is still `jax`'s: the cotangent `c` of the force is gathered at each pair's
+ends (`c_j - c_i`), pulled back through the pair's own gradient with `jax.vjp` (elementwise,
+no indexing), and scattered into `x`, `v` with the same scalar segment sums as the force.
+`jax.vjp` of `_pair_force` itself transposes the gathers `x[pairs]` into row scatters and
+the component slices into pads, which on XLA:CPU made the backward pass ~6x the forward.
+A `custom_vjp` has no forward mode, so `simulate` uses it only with reverse-only adjoints."""
+
+
+def _grid_gradients(g, k, l, l_dot, t):
+    """Family `k`'s per-pair `∂e/∂l + ∂δ/∂l̇`, `(d, *region)`."""
+    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(k, l, t)))(l)
+    if is_velocity_dependent(g):
+        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(k, l, l_dot, t)))(l_dot)
+    return grad_l
+
+
+def _grid_scatter(g, grads, like):
+    """`F[q] -= a`, `F[q + o] += a` for every family's per-pair values `a` `(d, *region)`, on a
+    grid shaped like `like` `(d, *shape)`: in-place adds into shifted slices."""
+    F = jnp.zeros_like(like)
+    for off, a_k in zip(g.offsets, grads):
+        a, b = grid_region(g.shape, off)
+        F = F.at[(slice(None),) + a].add(-a_k).at[(slice(None),) + b].add(a_k)
+    return F
 
 
 def _grid_force(g, x, v, t):
@@ -186,12 +274,28 @@ def _grid_force(g, x, v, t):
     then back to `(N, d)`. (`jax.grad` of the slices themselves gives a sum of pads, which
     XLA:CPU fused into one slow loop: 3-5x slower.)"""
     X, V = g.to_grid(x), g.to_grid(v)
-    F = jnp.zeros_like(X)
-    damped = is_velocity_dependent(g)
-    for k, (off, l, l_dot) in enumerate(zip(g.offsets, g.separations(X), g.separations(V))):
-        grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(k, l, t)))(l)
-        if damped:
-            grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(k, l, l_dot, t)))(l_dot)
-        a, b = grid_region(g.shape, off)
-        F = F.at[(slice(None),) + a].add(-grad_l).at[(slice(None),) + b].add(grad_l)
-    return F.reshape(x.shape[1], x.shape[0]).T
+    grads = [_grid_gradients(g, k, l, l_dot, t) for k, (l, l_dot) in enumerate(zip(g.separations(X), g.separations(V)))]
+    return _grid_scatter(g, grads, X).reshape(x.shape[1], x.shape[0]).T
+
+
+def _grid_pullback(arrays, static, x, v, t, c):
+    g = eqx.combine(arrays, static)
+    X, V, C = g.to_grid(x), g.to_grid(v), g.to_grid(c)
+
+    def local(arrays, ls, l_dots, t):
+        g = eqx.combine(arrays, static)
+        return [_grid_gradients(g, k, l, l_dot, t) for k, (l, l_dot) in enumerate(zip(ls, l_dots))]
+
+    _, pullback = jax.vjp(local, arrays, g.separations(X), g.separations(V), t)
+    # The force adds -a at q and +a at q + o, so each pair's cotangent is C[q + o] - C[q].
+    c_arrays, c_l, c_l_dot, c_t = pullback([-s for s in g.separations(C)])
+    # l = X[q] - X[q + o]: q receives +c_l, q + o receives -c_l (the force's scatter, negated).
+    n, d = x.shape
+    back = lambda c_k: (-_grid_scatter(g, c_k, X)).reshape(d, n).T
+    return c_arrays, back(c_l), back(c_l_dot), c_t
+
+
+# `_grid_force` with its reverse-mode derivative organised by hand, as `_pair_force_reverse`: the
+# cotangent grid is read at each pair's two nodes (slices), pulled back through the pair's own
+# gradient with `jax.vjp`, and added into shifted slices again.
+_grid_force_reverse = _with_reverse_rule(_grid_force, _grid_pullback)

@@ -1,5 +1,6 @@
 """The fast force paths stay derived: every force equals -grad of the total energy."""
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -77,6 +78,56 @@ def test_pair_path_is_finite_for_coincident_particles_and_zero_length_springs():
     assert np.isfinite(gk)
 
 
+def test_reverse_mode_pair_rule_equals_jax_derivatives_of_the_pair_path(x64):
+    # simulate gives pair forces a hand-organised reverse-mode rule (gather the cotangent at the
+    # ends, jax.vjp of each pair's own gradient, scatter): its Jacobians in x, v and the
+    # parameters, and its second derivatives, equal forward-mode derivatives of the plain path.
+    p, system = jp.scenes.cloth(nx=4, ny=4, shear=True, bend=True)
+    q = _state(p, jax.random.key(5))
+    where = lambda s: (s.forces[1].stiffness, s.forces[1].damping)
+    build = lambda theta: eqx.tree_at(where, system, tuple(theta))
+    reverse = lambda s: s._for_reverse_mode()
+    theta = jnp.array([300.0, 0.7])
+    plain = lambda theta: build(theta).force(q)
+    fast = lambda theta: reverse(build(theta)).force(q)
+    np.testing.assert_allclose(fast(theta), plain(theta), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(jax.jacrev(fast)(theta), jax.jacfwd(plain)(theta), rtol=1e-11, atol=1e-12)
+    loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
+    np.testing.assert_allclose(jax.jacrev(jax.grad(loss(fast)))(theta), jax.jacfwd(jax.jacfwd(loss(plain)))(theta), rtol=1e-10)
+    for argnum in (0, 1):
+        state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
+        expected = jax.jacfwd(state(system), argnum)(q.x, q.v)
+        np.testing.assert_allclose(jax.jacrev(state(reverse(system)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+
+
+def test_reverse_mode_pair_rule_through_simulate_matches_forward_mode_and_differences(x64):
+    # The default adjoint (which uses the rule) against diffrax.ForwardMode (which cannot) and
+    # central differences, for stiffness and damping of a damped, falling cloth.
+    p, system = jp.scenes.cloth(nx=4, ny=4, size=1.0, mass=0.1, stiffness=50.0, damping=0.5, shear=True, bend=True, drag=0.01)
+    where = lambda s: (s.forces[1].stiffness, s.forces[1].damping)
+
+    def loss(theta, adjoint=None):
+        s = eqx.tree_at(where, system, tuple(theta))
+        return jnp.sum(jp.simulate(s, p, t1=0.2, dt=1e-3, adjoint=adjoint).x[-1] ** 2)
+
+    theta = jnp.array([50.0, 0.5])
+    reverse = jax.grad(loss)(theta)
+    forward = jax.jacfwd(lambda th: loss(th, diffrax.ForwardMode()))(theta)
+    np.testing.assert_allclose(reverse, forward, rtol=1e-10)
+    h = jnp.array([1e-4, 1e-6])
+    fd = [(loss(theta.at[k].add(h[k])) - loss(theta.at[k].add(-h[k]))) / (2 * h[k]) for k in range(2)]
+    np.testing.assert_allclose(reverse, fd, rtol=1e-6)
+
+
+def test_reverse_mode_pair_rule_is_finite_for_coincident_particles():
+    x = jnp.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]])
+    v = jnp.array([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+    springs = jp.Springs(jnp.array([[0, 1], [1, 0], [1, 2]]), 10.0, 0.5, jnp.array([0.0, 0.5, 1.0]))
+    system = jp.System([springs])._for_reverse_mode()
+    gx, gv = jax.grad(lambda x, v: jnp.sum(system.force(jp.Particles(x, v)) ** 2), argnums=(0, 1))(x, v)
+    assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gv))
+
+
 # -- the grid-stencil path ---------------------------------------------------------------------
 
 
@@ -134,6 +185,26 @@ def test_grid_path_gradients_match_the_global_gradient_path(x64):
         np.testing.assert_allclose(jit(jax.jacrev, state_force, argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
 
 
+def test_reverse_mode_grid_rule_equals_jax_derivatives_of_the_grid_path(x64):
+    # The grid path's hand-organised reverse-mode rule (used by simulate): Jacobians in x, v and
+    # the parameters, and second derivatives, equal forward-mode derivatives of the plain path.
+    p, system = jp.scenes.cloth(nx=4, ny=3, shear=True, bend=True, drag=0.1, layout="grid")
+    q = _state(p, jax.random.key(6))
+    g = system.forces[1]
+    build = lambda theta: jp.System([system.forces[0], jp.GridSprings(g.shape, g.offsets, theta[0], theta[1], g.rest_length), system.forces[2]])
+    theta = jnp.array([300.0, 0.7])
+    plain = lambda theta: build(theta).force(q)
+    fast = lambda theta: build(theta)._for_reverse_mode().force(q)
+    np.testing.assert_allclose(fast(theta), plain(theta), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(jax.jacrev(fast)(theta), jax.jacfwd(plain)(theta), rtol=1e-11, atol=1e-12)
+    loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
+    np.testing.assert_allclose(jax.jit(jax.jacrev(jax.grad(loss(fast))))(theta), jax.jit(jax.jacfwd(jax.jacfwd(loss(plain))))(theta), rtol=1e-10)
+    for argnum in (0, 1):
+        state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
+        expected = jax.jacfwd(state(system), argnum)(q.x, q.v)
+        np.testing.assert_allclose(jax.jacrev(state(system._for_reverse_mode()), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+
+
 def test_grid_path_is_finite_for_coincident_nodes():
     # A 1x3 grid whose first two nodes coincide: zero-length springs (rest 0) and a collapsed
     # spring of rest length 0.5; forces and their gradients stay finite.
@@ -142,8 +213,9 @@ def test_grid_path_is_finite_for_coincident_nodes():
     springs = jp.GridSprings((1, 3), [(0, 1), (0, 2)], 10.0, 0.5, [jnp.array([[0.5, 1.0]]), 0.0])
     system = jp.System([springs])
     assert np.all(np.isfinite(system.force(jp.Particles(x, v))))
-    g = jax.jit(jax.grad(lambda x: jnp.sum(system.force(jp.Particles(x, v)) ** 2)))(x)
-    assert np.all(np.isfinite(g))
+    for s in (system, system._for_reverse_mode()):
+        g = jax.jit(jax.grad(lambda x: jnp.sum(s.force(jp.Particles(x, v)) ** 2)))(x)
+        assert np.all(np.isfinite(g))
 
 
 def test_grid_springs_reject_bad_input():
