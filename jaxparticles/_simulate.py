@@ -18,6 +18,12 @@ from ._trajectory import Trajectory
 from ._validation import as_float, concrete
 
 _ADAPTIVE_MAX_STEPS = 16**4
+# (Not BacksolveAdjoint: its own solver may be implicit, and would take jax.jvp of the
+# vector-field's vjp.)
+_REVERSE_ONLY_ADJOINTS = (diffrax.RecursiveCheckpointAdjoint,)
+# Solvers that only evaluate the vector field (a whitelist: implicit and any future
+# Jacobian-using solvers must see a vector field that supports jax.jvp).
+_EXPLICIT_SOLVERS = (AbstractPartitionedSolver, diffrax.AbstractERK, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.ReversibleHeun)
 
 
 def simulate(
@@ -53,7 +59,10 @@ def simulate(
         is the state. Default `None`: the final state only.
     - `stepsize_controller`: default `diffrax.ConstantStepSize()`; e.g.
         `diffrax.PIDController(rtol=1e-6, atol=1e-8)` with an adaptive solver.
-    - `adjoint`: how gradients are taken; default `diffrax.RecursiveCheckpointAdjoint()`. Use
+    - `adjoint`: how gradients are taken; default `diffrax.RecursiveCheckpointAdjoint()`
+        (about `sqrt(2 n)` checkpoints for `n` steps). For the fastest reverse pass store every
+        step: `RecursiveCheckpointAdjoint(checkpoints=n)` (with fixed steps, any `checkpoints`
+        from `n` up is raised to `max_steps`, diffrax's every-step fast path). Use
         `diffrax.ForwardMode()` for `jax.jvp`/`jax.jacfwd`.
     - `max_steps`: step budget. Default: enough for `(t1 - t0)/dt` fixed steps (when those are
         concrete), otherwise 65536.
@@ -104,9 +113,10 @@ def simulate(
         if solver.colliders is None:
             solver = HardContactEuler(system.colliders, solver.distance_tol, solver.velocity_tol)
         system = System(forces=system.forces)
-    if isinstance(adjoint, (diffrax.RecursiveCheckpointAdjoint, diffrax.BacksolveAdjoint)):
-        # These adjoints have no forward mode anyway: pair forces may carry their faster,
-        # hand-organised reverse-mode rule (see System._for_reverse_mode).
+    if isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and isinstance(solver, _EXPLICIT_SOLVERS):
+        # These adjoints have no forward mode anyway, and these solvers never differentiate the
+        # vector field (implicit ones take its Jacobian with jax.jvp): pair forces may carry
+        # their faster, hand-organised reverse-mode rule (see System._for_reverse_mode).
         system = system._for_reverse_mode()
     y0 = (x0, particles.v)
     args = (particles.m, particles.free)
@@ -116,6 +126,7 @@ def simulate(
     saveat = _saveat(saveat, t0, t1, x0.dtype)
     if max_steps is None:
         max_steps = _default_max_steps(fixed, t0, t1, dt)
+    adjoint = _every_step_checkpoints(adjoint, fixed, t0, t1, dt, max_steps)
 
     sol = diffrax.diffeqsolve(
         terms, solver, t0, t1, dt, y0, args=args,
@@ -177,6 +188,23 @@ def _default_max_steps(fixed, t0, t1, dt):
         n = (float(values[1]) - float(values[0])) / float(values[2])
         return max(int(math.ceil(n * (1 + 1e-6))) + 1, 1)
     return _ADAPTIVE_MAX_STEPS
+
+
+def _every_step_checkpoints(adjoint, fixed, t0, t1, dt, max_steps):
+    """A `RecursiveCheckpointAdjoint` asked for a checkpoint at every fixed step gets exactly
+    `max_steps` (the budget, a step or two more than taken): equinox's checkpointed loop has a
+    fast path only for `checkpoints == max_steps`, and with even one fewer its backward pass
+    re-runs every step's forward and its checkpoint bookkeeping (measured: 5.0x a forward pass
+    against 3.7x, 16k-particle cloth)."""
+    if not (isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is not None and fixed):
+        return adjoint
+    values = [concrete(a) for a in (t0, t1, dt)]
+    if any(v is None for v in values) or not isinstance(max_steps, int):
+        return adjoint
+    steps = math.ceil((float(values[1]) - float(values[0])) / float(values[2]) * (1 - 1e-6))
+    if steps <= adjoint.checkpoints < max_steps:
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)
+    return adjoint
 
 
 _HINTS = {

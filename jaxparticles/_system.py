@@ -52,7 +52,8 @@ class System(eqx.Module):
     _forces: tuple[AbstractForce, ...] | None
     _colliders: tuple[AbstractForce, ...] | None
     # Whether pair forces carry the hand-organised reverse-mode rule (`_pair_force_reverse`):
-    # set by `simulate` for the reverse-only adjoints, never by users (it rules out jax.jvp).
+    # set by `simulate` for a reverse-only adjoint with an explicit solver, never by users (it
+    # rules out jax.jvp).
     _reverse_pairs: bool = eqx.field(static=True)
 
     def __init__(self, forces=(), colliders=()):
@@ -70,9 +71,9 @@ class System(eqx.Module):
 
     def _for_reverse_mode(self) -> "System":
         """The same system, with pair forces whose reverse-mode derivative is organised by hand
-        (`_pair_force_reverse`): ~2x faster gradients through `simulate`, but no forward mode.
-        Only for solves whose adjoint is reverse-only anyway (`diffrax.RecursiveCheckpointAdjoint`,
-        `diffrax.BacksolveAdjoint`)."""
+        (`_pair_force_reverse`): faster gradients through `simulate`, but no forward mode.
+        Only for solves whose adjoint is reverse-only anyway (`diffrax.RecursiveCheckpointAdjoint`)
+        and whose solver never differentiates the vector field (explicit ones)."""
         new = System(self.forces, self.colliders)
         object.__setattr__(new, "_reverse_pairs", True)
         return new

@@ -114,6 +114,9 @@ def test_reverse_mode_pair_rule_through_simulate_matches_forward_mode_and_differ
     reverse = jax.grad(loss)(theta)
     forward = jax.jacfwd(lambda th: loss(th, diffrax.ForwardMode()))(theta)
     np.testing.assert_allclose(reverse, forward, rtol=1e-10)
+    # a checkpoint at each of the 200 steps (simulate raises it to the step budget: the fast path)
+    every_step = jax.grad(lambda th: loss(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=200)))(theta)
+    np.testing.assert_allclose(every_step, forward, rtol=1e-10)
     h = jnp.array([1e-4, 1e-6])
     fd = [(loss(theta.at[k].add(h[k])) - loss(theta.at[k].add(-h[k]))) / (2 * h[k]) for k in range(2)]
     np.testing.assert_allclose(reverse, fd, rtol=1e-6)
