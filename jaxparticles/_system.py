@@ -248,7 +248,8 @@ ends (`c_j - c_i`), pulled back through the pair's own gradient with `jax.vjp` (
 no indexing), and scattered into `x`, `v` with the same scalar segment sums as the force.
 `jax.vjp` of `_pair_force` itself transposes the gathers `x[pairs]` into row scatters and
 the component slices into pads, which on XLA:CPU made the backward pass ~6x the forward.
-A `custom_vjp` has no forward mode, so `simulate` uses it only with reverse-only adjoints."""
+A `custom_vjp` has no forward mode, so `simulate` uses it only with a reverse-only adjoint
+and an explicit solver."""
 
 
 def _grid_gradients(g, k, l, l_dot, t):
