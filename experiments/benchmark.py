@@ -18,7 +18,7 @@ in particle-steps per second at steady state (100 steps per compiled call, best 
 
 Then the gradient of a 100-step rollout's loss with respect to (stiffness, damping), as a ratio
 to the forward pass, and XLA's peak memory of the compiled gradient, for `jp.simulate` with
-diffrax's default adjoint and with a checkpoint per step, and for the hand-written scan with
+diffrax's default adjoint (`RecursiveCheckpointAdjoint()`, ~sqrt(2n) checkpoints) and with a checkpoint per step (jaxparticles' own default when it fits), and for the hand-written scan with
 `jax.checkpoint` on each step.
 
     python experiments/benchmark.py                  # 1k, 16k, 262k particles
@@ -193,10 +193,11 @@ def main(argv=None):
             "hand": best_time(jax.jit(loss_hand), th),
         }
         every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
+        sqrt_ckpt = diffrax.RecursiveCheckpointAdjoint()  # diffrax's default: ~sqrt(2n) checkpoints
         for name, g, base in (
-            ("jaxparticles pairs, default adjoint", jax.jit(jax.grad(loss_ours)), "pairs"),
+            ("jaxparticles pairs, sqrt(2n) checkpoints", jax.jit(jax.grad(lambda th: loss_ours(th, sqrt_ckpt))), "pairs"),
             ("jaxparticles pairs, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, every_step))), "pairs"),
-            ("jaxparticles grid, default adjoint", jax.jit(jax.grad(lambda th: loss_ours(th, grid=True))), "grid"),
+            ("jaxparticles grid, sqrt(2n) checkpoints", jax.jit(jax.grad(lambda th: loss_ours(th, sqrt_ckpt, grid=True))), "grid"),
             ("jaxparticles grid, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, every_step, grid=True))), "grid"),
             ("JAX hand-written scan, checkpoint per step", jax.jit(jax.grad(loss_hand)), "hand"),
         ):

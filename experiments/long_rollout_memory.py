@@ -28,7 +28,7 @@ DT = 1e-3
 def adjoints(n):
     """(name, simulate keyword arguments, whether reverse mode) for a rollout of n steps."""
     return [
-        ("RecursiveCheckpoint (default: ~sqrt(2n) checkpoints)", dict(adjoint=diffrax.RecursiveCheckpointAdjoint()), True),
+        ("RecursiveCheckpoint() (diffrax's ~sqrt(2n) checkpoints)", dict(adjoint=diffrax.RecursiveCheckpointAdjoint()), True),
         ("RecursiveCheckpoint(checkpoints=100)", dict(adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=100)), True),
         ("RecursiveCheckpoint(checkpoints=n): stores every step", dict(adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=n + 1)), True),
         ("DirectAdjoint", dict(adjoint=diffrax.DirectAdjoint()), True),

@@ -18,6 +18,9 @@ from ._trajectory import Trajectory
 from ._validation import as_float, concrete
 
 _ADAPTIVE_MAX_STEPS = 16**4
+# The default adjoint stores a checkpoint at every fixed step when they take at most this much
+# ((x, v) per step, per solve: per batch element under vmap); else diffrax's ~sqrt(2n).
+_EVERY_STEP_BYTES = 64 * 2**20
 # (Not BacksolveAdjoint: its own solver may be implicit, and would take jax.jvp of the
 # vector-field's vjp.)
 _REVERSE_ONLY_ADJOINTS = (diffrax.RecursiveCheckpointAdjoint,)
@@ -59,11 +62,13 @@ def simulate(
         is the state. Default `None`: the final state only.
     - `stepsize_controller`: default `diffrax.ConstantStepSize()`; e.g.
         `diffrax.PIDController(rtol=1e-6, atol=1e-8)` with an adaptive solver.
-    - `adjoint`: how gradients are taken; default `diffrax.RecursiveCheckpointAdjoint()`
-        (about `sqrt(2 n)` checkpoints for `n` steps). For the fastest reverse pass store every
-        step: `RecursiveCheckpointAdjoint(checkpoints=n)` (with fixed steps, any `checkpoints`
-        from `n` up is raised to `max_steps`, diffrax's every-step fast path). Use
-        `diffrax.ForwardMode()` for `jax.jvp`/`jax.jacfwd`.
+    - `adjoint`: how gradients are taken. Default: `diffrax.RecursiveCheckpointAdjoint` with a
+        checkpoint at every step when the steps are fixed and those checkpoints (the state
+        `(x, v)` times `max_steps`) take at most 64 MiB — the fastest reverse pass — else
+        diffrax's default (about `sqrt(2 n)` checkpoints for `n` steps, less memory, ~1.6x
+        slower). `RecursiveCheckpointAdjoint(checkpoints=k)` bounds memory to `k` states; with
+        fixed steps any `k` from `n` up is raised to `max_steps` (equinox's every-step fast
+        path). Use `diffrax.ForwardMode()` for `jax.jvp`/`jax.jacfwd`.
     - `max_steps`: step budget. Default: enough for `(t1 - t0)/dt` fixed steps (when those are
         concrete), otherwise 65536.
     - `throw`: if `True` (default) a failed solve raises an error saying what happened and what
@@ -82,6 +87,7 @@ def simulate(
     if not isinstance(solver, diffrax.AbstractSolver):
         raise ValueError(f"simulate: solver must be a diffrax.AbstractSolver, got {type(solver).__name__}")
     controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+    default_adjoint = adjoint is None
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if isinstance(adjoint, diffrax.BacksolveAdjoint) and isinstance(solver, AbstractPartitionedSolver) and "solver" not in adjoint.kwargs:
         raise ValueError(
@@ -126,6 +132,9 @@ def simulate(
     saveat = _saveat(saveat, t0, t1, x0.dtype)
     if max_steps is None:
         max_steps = _default_max_steps(fixed, t0, t1, dt)
+    if default_adjoint and fixed and isinstance(max_steps, int) and max_steps * 2 * x0.size * x0.dtype.itemsize <= _EVERY_STEP_BYTES:
+        # Small enough to store every step: the fastest reverse pass (see _every_step_checkpoints).
+        adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)
     adjoint = _every_step_checkpoints(adjoint, fixed, t0, t1, dt, max_steps)
 
     sol = diffrax.diffeqsolve(
