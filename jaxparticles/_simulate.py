@@ -130,12 +130,10 @@ def simulate(
         system, y0, args = _check_cotangents((system, y0, args))
     terms = _terms(system, solver, particles)
     saveat = _saveat(saveat, t0, t1, x0.dtype)
+    n = _fixed_step_count(fixed, t0, t1, dt)
     if max_steps is None:
-        max_steps = _default_max_steps(fixed, t0, t1, dt)
-    if default_adjoint and fixed and isinstance(max_steps, int) and max_steps * 2 * x0.size * x0.dtype.itemsize <= _EVERY_STEP_BYTES:
-        # Small enough to store every step: the fastest reverse pass (see _every_step_checkpoints).
-        adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)
-    adjoint = _every_step_checkpoints(adjoint, fixed, t0, t1, dt, max_steps)
+        max_steps = _default_max_steps(n)
+    adjoint = _checkpointed_adjoint(adjoint, not default_adjoint, n, max_steps, 2 * x0.size * x0.dtype.itemsize)
 
     sol = diffrax.diffeqsolve(
         terms, solver, t0, t1, dt, y0, args=args,
@@ -191,29 +189,32 @@ def _saveat(saveat, t0, t1, dtype):
     return diffrax.SaveAt(ts=ts)
 
 
-def _default_max_steps(fixed, t0, t1, dt):
+def _fixed_step_count(fixed, t0, t1, dt):
+    """`(t1 - t0)/dt` (a float) for fixed steps with concrete times, else None."""
     values = [concrete(a) for a in (t0, t1, dt)]
     if fixed and all(v is not None for v in values):
-        n = (float(values[1]) - float(values[0])) / float(values[2])
-        return max(int(math.ceil(n * (1 + 1e-6))) + 1, 1)
-    return _ADAPTIVE_MAX_STEPS
+        return (float(values[1]) - float(values[0])) / float(values[2])
+    return None
 
 
-def _every_step_checkpoints(adjoint, fixed, t0, t1, dt, max_steps):
-    """A `RecursiveCheckpointAdjoint` asked for a checkpoint at every fixed step gets exactly
-    `max_steps` (the budget, a step or two more than taken): equinox's checkpointed loop has a
-    fast path only for `checkpoints == max_steps`, and with even one fewer its backward pass
-    re-runs every step's forward and its checkpoint bookkeeping (measured: 5.0x a forward pass
-    against 3.7x, 16k-particle cloth)."""
-    if not (isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint) and adjoint.checkpoints is not None and fixed):
+def _default_max_steps(n):
+    return _ADAPTIVE_MAX_STEPS if n is None else max(int(math.ceil(n * (1 + 1e-6))) + 1, 1)
+
+
+def _checkpointed_adjoint(adjoint, given, n, max_steps, state_bytes):
+    """The adjoint to solve with. Fixed steps (`n` known) can take equinox's fast path for a
+    checkpointed loop, which exists only for `checkpoints == max_steps` (with even one fewer,
+    its backward pass re-runs every step's forward and its checkpoint bookkeeping: measured 5.0x
+    a forward pass against 3.7x, 16k-particle cloth). So the default (`given` False) stores
+    every step when that takes at most `_EVERY_STEP_BYTES`, and a `RecursiveCheckpointAdjoint`
+    asked for at least `n` checkpoints gets exactly `max_steps` (a step or two more)."""
+    if n is None or not isinstance(max_steps, int) or not isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint):
         return adjoint
-    values = [concrete(a) for a in (t0, t1, dt)]
-    if any(v is None for v in values) or not isinstance(max_steps, int):
-        return adjoint
-    steps = math.ceil((float(values[1]) - float(values[0])) / float(values[2]) * (1 - 1e-6))
-    if steps <= adjoint.checkpoints < max_steps:
-        return diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps)
-    return adjoint
+    if given:
+        every_step = adjoint.checkpoints is not None and math.ceil(n * (1 - 1e-6)) <= adjoint.checkpoints < max_steps
+    else:
+        every_step = max_steps * state_bytes <= _EVERY_STEP_BYTES
+    return diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps) if every_step else adjoint
 
 
 _HINTS = {
@@ -276,7 +277,6 @@ def _error_if_kept_jvp(msgs, primals, tangents):
     # mode can drop the check; 0 * c is not folded for floats (it is NaN for an infinite c).
     keep = 1.0 + 0.0 * jax.lax.stop_gradient(checked.reshape(-1)[0])
     return checked, tx * keep.astype(tx.dtype)
-
 
 
 _NONFINITE_GRADIENT = (

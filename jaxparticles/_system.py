@@ -183,11 +183,13 @@ class System(eqx.Module):
         return v, self.acceleration(t, x, v, m, free)
 
 
-def _pair_gradients(g, l, l_dot, t):
-    """Each pair's `∂(e + δ)/∂(l, l̇)` contribution to its force: `∂e/∂l + ∂δ/∂l̇`, `(S, d)`."""
-    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(l, t)))(l)
+def _pair_gradients(g, l, l_dot, t, *family):
+    """Each pair's `∂e/∂l + ∂δ/∂l̇` (its contribution to the force), shaped like `l`: for a pair
+    interaction `(S, d)`; for a grid interaction's offset family `k` (`family = (k,)`),
+    `(d, *region)`."""
+    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(*family, l, t)))(l)
     if is_velocity_dependent(g):
-        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(l, l_dot, t)))(l_dot)
+        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(*family, l, l_dot, t)))(l_dot)
     return grad_l
 
 
@@ -252,14 +254,6 @@ A `custom_vjp` has no forward mode, so `simulate` uses it only with a reverse-on
 and an explicit solver."""
 
 
-def _grid_gradients(g, k, l, l_dot, t):
-    """Family `k`'s per-pair `∂e/∂l + ∂δ/∂l̇`, `(d, *region)`."""
-    grad_l = jax.grad(lambda l: jnp.sum(g.pair_energy(k, l, t)))(l)
-    if is_velocity_dependent(g):
-        grad_l = grad_l + jax.grad(lambda l_dot: jnp.sum(g.pair_dissipation(k, l, l_dot, t)))(l_dot)
-    return grad_l
-
-
 def _grid_scatter(g, grads, like):
     """`F[q] -= a`, `F[q + o] += a` for every family's per-pair values `a` `(d, *region)`, on a
     grid shaped like `like` `(d, *shape)`: in-place adds into shifted slices."""
@@ -276,7 +270,7 @@ def _grid_force(g, x, v, t):
     then back to `(N, d)`. (`jax.grad` of the slices themselves gives a sum of pads, which
     XLA:CPU fused into one slow loop: 3-5x slower.)"""
     X, V = g.to_grid(x), g.to_grid(v)
-    grads = [_grid_gradients(g, k, l, l_dot, t) for k, (l, l_dot) in enumerate(zip(g.separations(X), g.separations(V)))]
+    grads = [_pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(zip(g.separations(X), g.separations(V)))]
     return _grid_scatter(g, grads, X).reshape(x.shape[1], x.shape[0]).T
 
 
@@ -286,7 +280,7 @@ def _grid_pullback(arrays, static, x, v, t, c):
 
     def local(arrays, ls, l_dots, t):
         g = eqx.combine(arrays, static)
-        return [_grid_gradients(g, k, l, l_dot, t) for k, (l, l_dot) in enumerate(zip(ls, l_dots))]
+        return [_pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(zip(ls, l_dots))]
 
     _, pullback = jax.vjp(local, arrays, g.separations(X), g.separations(V), t)
     # The force adds -a at q and +a at q + o, so each pair's cotangent is C[q + o] - C[q].
