@@ -38,6 +38,7 @@ from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential
 from ._forces.mouse import MouseSpring as MouseSpring
 from ._forces.gravity import Gravity as Gravity
+from ._forces.incidence import PairIncidence as PairIncidence
 from ._forces.grid_springs import GridSprings as GridSprings
 from ._forces.springs import Springs as Springs
 from ._neighbors import NeighborList as NeighborList, neighbor_list as neighbor_list

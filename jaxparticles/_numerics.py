@@ -1,23 +1,51 @@
 """Numerics that stay finite where the naive formula does not."""
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 
+@jax.custom_jvp
+def _inverse_norm(sq):
+    """`1/sqrt(sq)`, and 0 where `sq = 0` (with derivative 0 there)."""
+    positive = sq > 0
+    return jnp.where(positive, jax.lax.rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+@_inverse_norm.defjvp
+def _inverse_norm_jvp(primals, tangents):
+    # d(sq^-1/2) = -sq^-3/2 / 2 d(sq), as a product of the value (jax's own rule for rsqrt
+    # divides by sq: a division per pair in every second derivative).
+    (sq,), (sq_dot,) = primals, tangents
+    inverse = _inverse_norm(sq)
+    return inverse, -0.5 * inverse * inverse * inverse * sq_dot
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
 def safe_norm(a, axis=-1, keepdims=False):
     r"""Euclidean norm $|a|$ along `axis` whose value *and derivatives* are finite at `a = 0`.
 
     `jnp.linalg.norm` has gradient `a/|a|` = NaN at zero, which would poison every gradient of a
-    simulation with two coincident particles. The double `where` keeps the untaken branch finite
-    too (a single `where` still propagates NaN through its cotangent). At exactly zero the value
-    is 0 and the gradient 0 (a valid subgradient of the cone $|a|$).
+    simulation with two coincident particles. Here the derivative is $a \cdot \dot a / |a|$ where
+    $a \ne 0$ and 0 at exactly zero (a valid subgradient of the cone $|a|$), with one reciprocal
+    square root for the value and the derivative together; the double `where` inside keeps higher
+    derivatives finite too (a single `where` still propagates NaN through its cotangent).
     """
     sq = jnp.sum(a * a, axis=axis, keepdims=keepdims)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    return sq * _inverse_norm(sq)
+
+
+@safe_norm.defjvp
+def _safe_norm_jvp(axis, keepdims, primals, tangents):
+    (a,), (a_dot,) = primals, tangents
+    sq = jnp.sum(a * a, axis=axis, keepdims=keepdims)
+    inverse = _inverse_norm(sq)
+    return sq * inverse, jnp.sum(a * a_dot, axis=axis, keepdims=keepdims) * inverse
 
 
 def safe_unit(a, axis=-1):
     r"""$a / |a|$ along `axis`, and 0 where `a = 0` (the direction is undefined there)."""
-    n = safe_norm(a, axis=axis, keepdims=True)
-    positive = n > 0
-    return jnp.where(positive, a / jnp.where(positive, n, 1.0), 0.0)
+    # (The inverse norm without keepdims, then expanded: the same expression as in `safe_norm`,
+    # so XLA computes it once for a spring's length and direction.)
+    return a * jnp.expand_dims(_inverse_norm(jnp.sum(a * a, axis=axis)), axis)

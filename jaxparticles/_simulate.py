@@ -114,6 +114,7 @@ def simulate(
         raise ValueError(f"simulate: dt must be > 0, got {float(dt_)}")
 
     x0 = system.check(particles)
+    system = system._specialized()
     if isinstance(solver, HardContactEuler):
         # The lecture's hard model replaces the colliders' soft forces by velocity resets.
         if solver.colliders is None:
@@ -291,8 +292,12 @@ _NONFINITE_GRADIENT = (
 
 def _check_cotangents(tree):
     """The identity on `tree`, but in reverse mode the cotangent reaching each floating leaf is
-    checked to be finite (raising `_NONFINITE_GRADIENT`). Forward mode passes through unchanged."""
-    dynamic, static = eqx.partition(tree, eqx.is_inexact_array)
+    checked to be finite (raising `_NONFINITE_GRADIENT`). Forward mode passes through unchanged.
+
+    Only traced leaves are wrapped: a concrete one is a constant no cotangent reaches, and it
+    stays concrete, so forces can still see concrete values (a collider leaves out a friction
+    term whose coefficient is a concrete 0)."""
+    dynamic, static = eqx.partition(tree, lambda a: eqx.is_inexact_array(a) and isinstance(a, jax.core.Tracer))
     return eqx.combine(jax.tree.map(_cotangent_checked, dynamic), static)
 
 

@@ -5,6 +5,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxparticles as jp
 from helpers import lecture_spring_forces
@@ -238,3 +239,39 @@ def test_grid_springs_reject_bad_input():
         jp.System([jp.GridSprings((3, 3), [(0, 1)], 1.0)]).force(jp.Particles(jnp.zeros((8, 2))))
     with pytest.raises(ValueError, match="layout"):
         jp.scenes.cloth(layout="csr")
+
+
+def test_incidence_gather_equals_the_scatter_it_replaces(x64):
+    # Springs built from concrete pairs gather each particle's springs (PairIncidence) instead
+    # of scattering: the sums must equal segment sums over the pairs, for particles with many,
+    # one or no springs, repeated pairs, and more particles than the pairs mention.
+    rng = np.random.default_rng(0)
+    pairs = np.concatenate([rng.integers(0, 9, size=(40, 2)), [[3, 3], [0, 8], [0, 8]]])
+    n = 12
+    a = jnp.asarray(rng.normal(size=(pairs.shape[0], 3)))
+    incidence = jp.PairIncidence.build(pairs)
+    expected = jax.ops.segment_sum(a, pairs[:, 1], n) - jax.ops.segment_sum(a, pairs[:, 0], n)
+    np.testing.assert_allclose(incidence.accumulate(a, n), expected, rtol=1e-14, atol=1e-14)
+    # The whole force, and its Jacobians, against the same springs without the tables.
+    springs = jp.Springs(pairs, stiffness=jnp.asarray(rng.uniform(1, 2, pairs.shape[0])), damping=0.3, rest_length=0.1)
+    assert springs.incidence is not None
+    scattered = eqx.tree_at(lambda s: s.incidence, springs, None, is_leaf=lambda v: v is None)
+    q = jp.Particles(jnp.asarray(rng.normal(size=(n, 3))), jnp.asarray(rng.normal(size=(n, 3))), jnp.ones(n))
+    force = lambda s, x, v: jp.System([s]).force(jp.Particles(x, v, q.m))
+    np.testing.assert_allclose(force(springs, q.x, q.v), force(scattered, q.x, q.v), rtol=1e-13, atol=1e-13)
+    for argnums in (1, 2):
+        np.testing.assert_allclose(jax.jacrev(force, argnums)(springs, q.x, q.v), jax.jacfwd(force, argnums)(scattered, q.x, q.v), rtol=1e-12, atol=1e-12)
+    # Pairs known only at run time (traced) have no tables and keep the scatter.
+    seen = []
+    jax.jit(lambda p: seen.append(jp.Springs(p, 1.0).incidence) or p)(pairs)
+    assert seen == [None]
+
+
+def test_springs_refuse_pairs_replaced_after_construction():
+    p, system = jp.scenes.rope(n=6)
+    (springs,) = [f for f in system.forces if isinstance(f, jp.Springs)]
+    moved = eqx.tree_at(lambda s: s.pairs, springs, springs.pairs[::-1])
+    with pytest.raises(ValueError, match="Springs.incidence"):
+        jp.System([moved]).force(p)
+    with pytest.raises(ValueError, match="Springs.incidence"):
+        jp.simulate(jp.System([moved]), p, t1=0.01, dt=1e-3)

@@ -208,3 +208,21 @@ def test_containers_work_under_jit_of_the_whole_system():
         system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -9.81]))], colliders=[collider])
         x = jax.jit(lambda s: jp.simulate(s, p, t1=1.0, dt=1e-3).x[-1])(system)
         assert float(x[0, 2]) > -1.0  # held by the container's floor (depth mg/k below it)
+
+
+def test_zero_contact_coefficients_left_out_keep_values_and_gradients(x64):
+    # A collider whose damping, friction and mu are concrete zeros leaves those terms out of
+    # the trace; the motion must equal the one with the same zeros traced (all terms kept), and
+    # the gradient with respect to those coefficients at 0 (now traced: kept) must equal
+    # central differences.
+    def loss(theta, x0y=0.0):
+        return _bounce_loss(theta, x0y)
+
+    zeros = jnp.array([3e3, 0.0, 0.0, 0.0, 0.8])
+    concrete = _bounce_loss(zeros, 0.0)                  # closed over: the terms are left out
+    traced = jax.jit(loss)(zeros)                        # traced: every term is evaluated
+    np.testing.assert_allclose(concrete, traced, rtol=1e-13)
+    grad = jax.grad(loss)(zeros)
+    assert np.all(grad[1:4] != 0)                        # each coefficient moves the bounce
+    fd = central_difference(jax.jit(loss), zeros, eps=1e-6 * np.maximum(np.abs(np.asarray(zeros)), 1.0))
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-9)

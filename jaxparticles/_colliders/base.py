@@ -9,6 +9,7 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Scalar
 
 from .._forces.base import AbstractDissipation, AbstractPotential
@@ -43,6 +44,10 @@ class Contact(eqx.Module):
     friction_eps: Float[Array, ""]
     damping_width: Float[Array, ""]
     restitution: Float[Array, ""]
+    # Which of damping, friction, mu were concrete zeros when `simulate` set up the solve
+    # (`_with_known_zeros`): inside the solve's loop every leaf is traced, so this is how the
+    # dissipation can still leave those terms out. Empty for a Contact built by a user.
+    _known_zero: frozenset = eqx.field(static=True)
 
     def __init__(self, stiffness=1e4, damping=0.0, friction=0.0, mu=0.0, friction_eps=1e-2,
                  damping_width=1e-3, restitution=1.0, *, owner="Contact"):
@@ -56,6 +61,15 @@ class Contact(eqx.Module):
         kr = concrete(restitution)
         if kr is not None and float(kr) > 1.0:
             raise ValueError(f"{owner}.restitution: must lie in [0, 1], got {float(kr)}")
+        self._known_zero = frozenset()
+
+    def _with_known_zeros(self) -> "Contact":
+        """The same contact, remembering which of `damping`, `friction`, `mu` are concrete zeros
+        now (a static field, so it survives the solve's tracing)."""
+        new = Contact(self.stiffness, self.damping, self.friction, self.mu, self.friction_eps, self.damping_width, self.restitution)
+        zeros = frozenset(name for name in ("damping", "friction", "mu") if not _maybe_nonzero(getattr(self, name)))
+        object.__setattr__(new, "_known_zero", self._known_zero | zeros)
+        return new
 
 
 class AbstractCollider(AbstractPotential, AbstractDissipation):
@@ -82,6 +96,9 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
             raise ValueError(f"{type(self).__name__}: is {d}-dimensional but the particles have dimension {x.shape[-1]}")
         return x
 
+    def _specialized(self):
+        return eqx.tree_at(lambda c: c.contact, self, self.contact._with_known_zeros())
+
     def normal(self, x: Float[Array, " d"]) -> Float[Array, " d"]:
         """Unit outward normal at `x`: the normalised gradient of the signed distance."""
         return safe_unit(jax.grad(self.signed_distance)(x))
@@ -95,7 +112,10 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
 
     def depth(self, x: Float[Array, "N d"]) -> Float[Array, " N"]:
         """Penetration depth `max(0, -d)` (m) of each particle."""
-        return jnp.maximum(-jax.vmap(self.signed_distance)(x), 0.0)
+        d = jax.vmap(self.signed_distance)(x)
+        # (`where`, not `maximum`: the same value and derivative away from d = 0, without the
+        # tie-splitting select and divide jax's `maximum` derivative costs at every particle.)
+        return jnp.where(d < 0, -d, 0.0)
 
     def potential_energy(self, x, m, t):
         del m, t
@@ -104,20 +124,37 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     def dissipation(self, x, v, m, t):
         del m, t
         c = self.contact
+        # A term whose coefficient is a concrete 0 (not a parameter being traced, vmapped or
+        # differentiated) is exactly 0 with all its derivatives in x and v: leave it out of the
+        # trace. A plain ground (stiffness only) then costs no normals, projections or square
+        # roots per particle (a 16k cloth step: ~0.1 ms).
+        damped, linear, coulomb = (name not in c._known_zero and _maybe_nonzero(getattr(c, name)) for name in ("damping", "friction", "mu"))
+        if not (damped or linear or coulomb):
+            return jnp.zeros((), x.dtype)
         depth = self.depth(x)
         n = jax.vmap(self.normal)(x)
         vn = jnp.sum(n * v, axis=-1)
-        vt = v - vn[:, None] * n
-        width = jnp.where(c.damping_width > 0, c.damping_width, 1.0)
-        u = jnp.where(c.damping_width > 0, jnp.clip(depth / width, 0.0, 1.0), (depth > 0).astype(depth.dtype))
-        switch = u * u * (3.0 - 2.0 * u)
-        normal_force = c.stiffness * depth
-        vt_sq = jnp.sum(vt * vt, axis=-1)
-        return jnp.sum(
-            0.5 * c.damping * switch * vn**2
-            + 0.5 * c.friction * normal_force * vt_sq
-            + c.mu * normal_force * jnp.sqrt(vt_sq + c.friction_eps**2)
-        )
+        total = jnp.zeros((), x.dtype)
+        if damped:
+            width = jnp.where(c.damping_width > 0, c.damping_width, 1.0)
+            u = jnp.where(c.damping_width > 0, jnp.clip(depth / width, 0.0, 1.0), (depth > 0).astype(depth.dtype))
+            switch = u * u * (3.0 - 2.0 * u)
+            total = total + jnp.sum(0.5 * c.damping * switch * vn**2)
+        if linear or coulomb:
+            vt = v - vn[:, None] * n
+            normal_force = c.stiffness * depth
+            vt_sq = jnp.sum(vt * vt, axis=-1)
+            if linear:
+                total = total + jnp.sum(0.5 * c.friction * normal_force * vt_sq)
+            if coulomb:
+                total = total + jnp.sum(c.mu * normal_force * jnp.sqrt(vt_sq + c.friction_eps**2))
+        return total
+
+
+def _maybe_nonzero(coefficient) -> bool:
+    """False only for a coefficient whose value is known now and is exactly 0."""
+    value = concrete(coefficient)
+    return value is None or bool(np.any(value != 0))
 
 
 def damping_for_restitution(restitution, stiffness, mass):

@@ -62,7 +62,12 @@ class Plane(AbstractCollider):
         return self.point.shape[0]
 
     def signed_distance(self, x):
-        return jnp.dot(x - self.point, self.normal_vector)
+        return jnp.sum((x - self.point) * self.normal_vector, axis=-1)
+
+    def normal(self, x):
+        # The gradient of the signed distance is the (unit) normal vector everywhere: the same
+        # value `jax.grad` gives, without normalising it again at every particle.
+        return jnp.broadcast_to(self.normal_vector, jnp.shape(x)).astype(jnp.result_type(x, self.normal_vector))
 
 
 class Sphere(AbstractCollider):

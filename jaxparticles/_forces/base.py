@@ -26,6 +26,12 @@ class AbstractForce(eqx.Module):
         returns `x` wrapped in an `eqx.error_if` that fails at run time. Returns `x` otherwise.
         """
 
+    def _specialized(self) -> "AbstractForce":
+        """The same force, with what is known now about its values (e.g. a coefficient that is a
+        concrete 0) kept in static fields, for `simulate` to call before its solve traces every
+        leaf. Must not change any value or derivative. Default: `self`."""
+        return self
+
 
 class AbstractPotential(AbstractForce):
     r"""A conservative force $f = -\partial U / \partial x$."""

@@ -29,4 +29,4 @@ class Gravity(AbstractPotential):
 
     def potential_energy(self, x, m, t):
         del t
-        return -jnp.sum(m * (x @ self.g))
+        return -jnp.sum(m * jnp.sum(x * self.g, axis=-1))

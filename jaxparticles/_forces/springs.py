@@ -4,6 +4,7 @@ from jaxtyping import Array, Float, Int
 from .._numerics import safe_norm, safe_unit
 from .._validation import as_float, as_index, check_index_range, check_scalar_or
 from .base import AbstractPairInteraction
+from .incidence import PairIncidence
 
 
 class Springs(AbstractPairInteraction):
@@ -24,12 +25,19 @@ class Springs(AbstractPairInteraction):
     - `stiffness`: $k_s$ (N/m), `>= 0`, a scalar shared by all springs or shape `(S,)`.
     - `damping`: $k_d$ (N·s/m), `>= 0`, scalar or `(S,)`. Default 0.
     - `rest_length`: $r$ (m), `>= 0`, scalar or `(S,)`. Default 0 (a zero-length spring).
+
+    From concrete `pairs` the springs also build their `incidence` (each particle's springs, a
+    [`jaxparticles.PairIncidence`][]), so forces are gathered per particle instead of scattered
+    (~1.5x faster on CPU). Build a new `Springs` to change the pairs: replacing `pairs` in place
+    (`eqx.tree_at`) leaves stale tables, which `check` (run by `simulate` and `System.force`)
+    reports as a `ValueError`.
     """
 
     pairs: Int[Array, "S 2"]
     stiffness: Float[Array, "*S"]
     damping: Float[Array, "*S"]
     rest_length: Float[Array, "*S"]
+    incidence: PairIncidence | None
 
     def __init__(self, pairs, stiffness, damping=0.0, rest_length=0.0):
         pairs = as_index(pairs, "Springs.pairs")
@@ -40,6 +48,7 @@ class Springs(AbstractPairInteraction):
             a = check_scalar_or(as_float(value, f"Springs.{name}", sign="nonnegative"), (s,), f"Springs.{name}", "one per spring")
             setattr(self, name, a)
         self.pairs = pairs
+        self.incidence = PairIncidence.build(pairs)
 
     @classmethod
     def from_positions(cls, pairs, x, stiffness, damping=0.0):
@@ -51,6 +60,8 @@ class Springs(AbstractPairInteraction):
         return cls(pairs, stiffness, damping, rest)
 
     def check(self, x):
+        if self.incidence is not None and (why := self.incidence.mismatch(self.pairs)) is not None:
+            raise ValueError(f"Springs.incidence: {why}; build a new Springs(pairs, ...) to change the pairs")
         return check_index_range(self.pairs, x.shape[0], "Springs.pairs", x)
 
     def pair_energy(self, l, t):
