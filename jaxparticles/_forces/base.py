@@ -72,6 +72,9 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     gradient of each pair's term with respect to its own separation, $g_s = \partial e_s/\partial l_s$,
     then one scalar scatter per component ($f_i \mathrel{-}= g_s$, $f_j \mathrel{+}= g_s$) —
     equal to $-\partial U/\partial x$, without the row scatter `jax.grad` of `x[pairs]` makes.
+    A subclass that also has an `incidence` field (a [`jaxparticles.PairIncidence`][] of its
+    pairs, as [`jaxparticles.Springs`][] builds) has its per-pair gradients gathered per particle
+    instead of scattered.
     """
 
     pairs: eqx.AbstractVar[Int[Array, "S 2"]]
