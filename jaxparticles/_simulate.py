@@ -292,10 +292,8 @@ _NONFINITE_GRADIENT = (
 
 def _check_cotangents(tree):
     """The identity on `tree`, but in reverse mode the cotangent reaching each floating leaf is
-    checked to be finite (raising `_NONFINITE_GRADIENT`). Forward mode passes through unchanged.
-
-    Only traced leaves are wrapped: a concrete one is a constant that no cotangent reaches."""
-    dynamic, static = eqx.partition(tree, lambda a: eqx.is_inexact_array(a) and isinstance(a, jax.core.Tracer))
+    checked to be finite (raising `_NONFINITE_GRADIENT`). Forward mode passes through unchanged."""
+    dynamic, static = eqx.partition(tree, eqx.is_inexact_array)
     return eqx.combine(jax.tree.map(_cotangent_checked, dynamic), static)
 
 

@@ -200,7 +200,7 @@ def _pair_gradients(g, l, l_dot, t, *family):
     return grad_l
 
 
-def _scatter_pairs(g, a, n):
+def _add_to_particles(g, a, n):
     """`f_j += a_s`, `f_i -= a_s` for every pair `s = (i, j)` of `g`, into `n` particles.
 
     With the force's `incidence` tables (`Springs` builds them from concrete pairs) each
@@ -217,7 +217,7 @@ def _pair_force(g, x, v, t):
     """`-∂(U + D)/∂(x, v)` of a pair interaction: per-pair gradients with respect to each pair's
     own separation and relative velocity, then added into the particles per component."""
     i, j = g.pairs[:, 0], g.pairs[:, 1]
-    return _scatter_pairs(g, _pair_gradients(g, x[i] - x[j], v[i] - v[j], t), x.shape[0])
+    return _add_to_particles(g, _pair_gradients(g, x[i] - x[j], v[i] - v[j], t), x.shape[0])
 
 
 def _with_reverse_rule(plain, pullback):
@@ -253,7 +253,7 @@ def _pair_pullback(arrays, static, x, v, t, c):
     c_arrays, c_l, c_l_dot, c_t = pullback(c[j] - c[i])
     # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's scatter, negated).
     n = x.shape[0]
-    return c_arrays, -_scatter_pairs(g, c_l, n), -_scatter_pairs(g, c_l_dot, n), c_t
+    return c_arrays, -_add_to_particles(g, c_l, n), -_add_to_particles(g, c_l_dot, n), c_t
 
 
 _pair_force_reverse = _with_reverse_rule(_pair_force, _pair_pullback)
@@ -261,7 +261,7 @@ _pair_force_reverse.__doc__ = """`_pair_force`, with its reverse-mode derivative
 
 The derivative is still `jax`'s: the cotangent `c` of the force is gathered at each pair's
 ends (`c_j - c_i`), pulled back through the pair's own gradient with `jax.vjp` (elementwise,
-no indexing), and added into `x`, `v` the same way as the force (`_scatter_pairs`).
+no indexing), and added into `x`, `v` the same way as the force (`_add_to_particles`).
 `jax.vjp` of `_pair_force` itself transposes the gathers `x[pairs]` into row scatters and
 the component slices into pads, which on XLA:CPU made the backward pass ~6x the forward.
 A `custom_vjp` has no forward mode, so `simulate` uses it only with a reverse-only adjoint

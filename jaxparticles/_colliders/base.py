@@ -66,8 +66,8 @@ class Contact(eqx.Module):
     def _with_known_zeros(self) -> "Contact":
         """The same contact, remembering which of `damping`, `friction`, `mu` are concrete zeros
         now (a static field, so it survives the solve's tracing)."""
-        new = Contact(self.stiffness, self.damping, self.friction, self.mu, self.friction_eps, self.damping_width, self.restitution)
-        zeros = frozenset(name for name in ("damping", "friction", "mu") if not _maybe_nonzero(getattr(self, name)))
+        new = jax.tree.map(lambda a: a, self)  # a copy, whose static field can be set
+        zeros = frozenset(name for name in ("damping", "friction", "mu") if _is_concrete_zero(getattr(self, name)))
         object.__setattr__(new, "_known_zero", self._known_zero | zeros)
         return new
 
@@ -124,11 +124,11 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     def dissipation(self, x, v, m, t):
         del m, t
         c = self.contact
-        # A term whose coefficient is a concrete 0 (not a parameter being traced, vmapped or
-        # differentiated) is exactly 0 with all its derivatives in x and v: leave it out of the
-        # trace. A plain ground (stiffness only) then costs no normals, projections or square
-        # roots per particle (a 16k cloth step: ~0.1 ms).
-        damped, linear, coulomb = (name not in c._known_zero and _maybe_nonzero(getattr(c, name)) for name in ("damping", "friction", "mu"))
+        # A term whose coefficient was a concrete 0 when `simulate` set up the solve (not a
+        # parameter being traced, vmapped or differentiated; `Contact._with_known_zeros`) is
+        # exactly 0 with all its derivatives in x and v: leave it out of the trace. A plain
+        # ground (stiffness only) then costs no normals, projections or square roots per particle.
+        damped, linear, coulomb = (name not in c._known_zero for name in ("damping", "friction", "mu"))
         if not (damped or linear or coulomb):
             return jnp.zeros((), x.dtype)
         depth = self.depth(x)
@@ -151,10 +151,10 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
         return total
 
 
-def _maybe_nonzero(coefficient) -> bool:
-    """False only for a coefficient whose value is known now and is exactly 0."""
+def _is_concrete_zero(coefficient) -> bool:
+    """Whether a coefficient's value is known now and is exactly 0."""
     value = concrete(coefficient)
-    return value is None or bool(np.any(value != 0))
+    return value is not None and not np.any(value != 0)
 
 
 def damping_for_restitution(restitution, stiffness, mass):
