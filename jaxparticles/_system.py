@@ -200,15 +200,50 @@ def _pair_gradients(g, l, l_dot, t, *family):
     return grad_l
 
 
-def _add_to_particles(g, a, n):
-    """`f_j += a_s`, `f_i -= a_s` for every pair `s = (i, j)` of `g`, into `n` particles.
+def _by_component(g) -> bool:
+    """Whether `System` evaluates the pair interaction `g` components-first: with its
+    `incidence` tables (`Springs` builds them from concrete pairs), per-pair values are laid out
+    `(d, S)`, each component a contiguous row. On XLA:CPU, per-component gathers, pair terms
+    evaluated one pair at a time under `jax.vmap` along the rows, and per-particle sums over
+    rows made `simulate` 1.27-1.38x faster and its gradient 1.15x faster than the same work
+    on `(S, d)` rows (16k-particle cloth; 1.11x forward at 262k; in-process A/B)."""
+    return getattr(g, "incidence", None) is not None
 
-    With the force's `incidence` tables (`Springs` builds them from concrete pairs) each
-    particle gathers its own pairs; otherwise two scalar segment sums per component (faster
-    here than one over the concatenated ends, and far faster than a row scatter)."""
-    incidence = getattr(g, "incidence", None)
-    if incidence is not None:
-        return incidence.accumulate(a, n)
+
+def _differences(g, a):
+    """`a[i] - a[j]` for every pair `(i, j)` of `g`: `(d, S)` components-first (see
+    `_by_component`), else `(S, d)`."""
+    i, j = g.pairs[:, 0], g.pairs[:, 1]
+    if _by_component(g):
+        return jnp.stack([a[:, k][i] - a[:, k][j] for k in range(a.shape[1])])
+    return a[i] - a[j]
+
+
+def _per_pair_axes(g):
+    """`jax.vmap` axes of the force `g` over its pairs: 0 for the arrays with one entry per
+    pair (leading axis of length `S`, e.g. per-spring stiffness), None for shared ones."""
+    s = g.pairs.shape[0]
+    return jax.tree.map(lambda a: 0 if eqx.is_array(a) and a.ndim >= 1 and a.shape[0] == s else None, g)
+
+
+def _pair_terms(g, l, l_dot, t):
+    """`_pair_gradients` of `g` at separations `l` and relative velocities `l_dot`, laid out as
+    `_differences` gives them; components-first, one pair at a time under `jax.vmap`."""
+    if not _by_component(g):
+        return _pair_gradients(g, l, l_dot, t)
+    one = lambda g, l, l_dot: _pair_gradients(g, l[None], l_dot[None], t)[0]
+    return jax.vmap(one, in_axes=(_per_pair_axes(g), 1, 1), out_axes=1)(g, l, l_dot)
+
+
+def _add_to_particles(g, a, n):
+    """`f_j += a_s`, `f_i -= a_s` for every pair `s = (i, j)` of `g`, into `n` particles, from
+    per-pair values laid out as `_differences` gives them.
+
+    With the force's `incidence` tables each particle gathers its own pairs; otherwise two
+    scalar segment sums per component (faster here than one over the concatenated ends, and far
+    faster than a row scatter)."""
+    if _by_component(g):
+        return g.incidence.accumulate_by_component(a, n)
     i, j = g.pairs[:, 0], g.pairs[:, 1]
     return jnp.stack([jax.ops.segment_sum(a[:, k], j, n) - jax.ops.segment_sum(a[:, k], i, n) for k in range(a.shape[1])], axis=1)
 
@@ -216,8 +251,7 @@ def _add_to_particles(g, a, n):
 def _pair_force(g, x, v, t):
     """`-∂(U + D)/∂(x, v)` of a pair interaction: per-pair gradients with respect to each pair's
     own separation and relative velocity, then added into the particles per component."""
-    i, j = g.pairs[:, 0], g.pairs[:, 1]
-    return _add_to_particles(g, _pair_gradients(g, x[i] - x[j], v[i] - v[j], t), x.shape[0])
+    return _add_to_particles(g, _pair_terms(g, _differences(g, x), _differences(g, v), t), x.shape[0])
 
 
 def _with_reverse_rule(plain, pullback):
@@ -247,10 +281,9 @@ def _with_reverse_rule(plain, pullback):
 
 def _pair_pullback(arrays, static, x, v, t, c):
     g = eqx.combine(arrays, static)
-    i, j = g.pairs[:, 0], g.pairs[:, 1]
-    local = lambda arrays, l, l_dot, t: _pair_gradients(eqx.combine(arrays, static), l, l_dot, t)
-    _, pullback = jax.vjp(local, arrays, x[i] - x[j], v[i] - v[j], t)
-    c_arrays, c_l, c_l_dot, c_t = pullback(c[j] - c[i])
+    local = lambda arrays, l, l_dot, t: _pair_terms(eqx.combine(arrays, static), l, l_dot, t)
+    _, pullback = jax.vjp(local, arrays, _differences(g, x), _differences(g, v), t)
+    c_arrays, c_l, c_l_dot, c_t = pullback(-_differences(g, c))
     # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's scatter, negated).
     n = x.shape[0]
     return c_arrays, -_add_to_particles(g, c_l, n), -_add_to_particles(g, c_l_dot, n), c_t

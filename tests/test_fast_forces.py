@@ -101,6 +101,34 @@ def test_reverse_mode_pair_rule_equals_jax_derivatives_of_the_pair_path(x64):
         np.testing.assert_allclose(jax.jacrev(state(reverse(system)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
 
 
+def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
+    # Springs with tables evaluate each pair's terms one pair at a time (vmap over the pairs):
+    # per-spring stiffness, damping and rest length must follow their own spring, in the force
+    # and in the reverse rule's parameter cotangents; against the same springs without tables
+    # (segment sums over the whole (S, d) arrays) and the global -grad of the energy.
+    p, system = jp.scenes.cloth(nx=4, ny=3, shear=True, bend=True)
+    springs = system.forces[1]
+    s = springs.pairs.shape[0]
+    rng = np.random.default_rng(3)
+    theta = tuple(jnp.asarray(rng.uniform(lo, hi, s)) for lo, hi in ((20.0, 80.0), (0.1, 0.9), (0.05, 0.4)))
+    q = _state(p, jax.random.key(8))
+    where = lambda g: (g.stiffness, g.damping, g.rest_length)
+    no_tables = lambda g: eqx.tree_at(lambda g: g.incidence, g, None, is_leaf=lambda v: v is None)
+
+    def force(theta, tables=True, reverse=False):
+        g = eqx.tree_at(where, springs, theta)
+        system = jp.System([g if tables else no_tables(g)])
+        return (system._for_reverse_mode() if reverse else system).force(q)
+
+    reference = _energy_forces(jp.System([eqx.tree_at(where, springs, theta)]), q)
+    np.testing.assert_allclose(force(theta), reference, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(force(theta, tables=False), reference, rtol=1e-12, atol=1e-12)
+    expected = jax.jacfwd(lambda th: force(th, tables=False))(theta)
+    for got in (jax.jacrev(lambda th: force(th, reverse=True))(theta), jax.jacrev(force)(theta)):
+        for a, b in zip(got, expected):
+            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
+
+
 def test_reverse_mode_pair_rule_through_simulate_matches_forward_mode_and_differences(x64):
     # The default adjoint (which uses the rule) against diffrax.ForwardMode (which cannot) and
     # central differences, for stiffness and damping of a damped, falling cloth.

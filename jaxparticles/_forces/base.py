@@ -74,7 +74,11 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     equal to $-\partial U/\partial x$, without the row scatter `jax.grad` of `x[pairs]` makes.
     A subclass that also has an `incidence` field (a [`jaxparticles.PairIncidence`][] of its
     pairs, as [`jaxparticles.Springs`][] builds) has its per-pair gradients gathered per particle
-    instead of scattered.
+    instead of scattered, and computed components-first: `pair_energy` and `pair_dissipation`
+    are then evaluated one pair at a time under `jax.vmap` (with `l` of shape `(1, d)`), which
+    takes every array field whose leading axis has length `S` as one value per pair and all
+    others as shared. Such a subclass must keep per-pair parameters in that form (scalars or
+    leading axis `S`), as `Springs` does.
     """
 
     pairs: eqx.AbstractVar[Int[Array, "S 2"]]

@@ -47,9 +47,13 @@ class PairIncidence(eqx.Module):
     def accumulate(self, a: Float[Array, "S d"], n: int) -> Float[Array, "N d"]:
         """`f[pairs[s, 1]] += a[s]`, `f[pairs[s, 0]] -= a[s]` for every pair `s`, into `n >=
         self.n` particles: each particle sums its pairs' values, per component."""
-        d = a.shape[1]
-        padded = jnp.concatenate([a, jnp.zeros((1, d), a.dtype)])
-        f = jnp.stack([jnp.sum(padded[:, k][self.second], 0) - jnp.sum(padded[:, k][self.first], 0) for k in range(d)], axis=1)
+        return self.accumulate_by_component(a.T, n)
+
+    def accumulate_by_component(self, a: Float[Array, "d S"], n: int) -> Float[Array, "N d"]:
+        """`accumulate` of per-pair values laid out components-first, `(d, S)` (each particle
+        gathers from contiguous rows: how `System` adds its pair forces)."""
+        padded = jnp.concatenate([a, jnp.zeros((a.shape[0], 1), a.dtype)], axis=1)
+        f = jnp.stack([jnp.sum(row[self.second], 0) - jnp.sum(row[self.first], 0) for row in padded], axis=1)
         return jnp.pad(f, ((0, n - self.n), (0, 0))) if n > self.n else f
 
     def mismatch(self, pairs) -> str | None:
