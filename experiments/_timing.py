@@ -16,6 +16,21 @@ def best_time(f, *args, repeats=3):
     return best
 
 
+def interleaved_best_times(calls, repeats=5):
+    """The best of `repeats` wall times (s) of each zero-argument `calls[name]()`, after one
+    warm-up call each, taken round-robin (one call of each per round): a machine whose speed
+    drifts during the run then biases no row against another."""
+    for call in calls.values():
+        jax.block_until_ready(call())
+    best = {name: float("inf") for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            t = time.perf_counter()
+            jax.block_until_ready(call())
+            best[name] = min(best[name], time.perf_counter() - t)
+    return best
+
+
 def peak_mib(compiled):
     """XLA's buffer assignment for a compiled function: temporaries + arguments + outputs (MiB)."""
     m = compiled.memory_analysis()

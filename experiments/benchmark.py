@@ -2,7 +2,9 @@
 
 The workload (issue "Speed and scale"): a float32 cloth with structural, shear and bend springs
 (~6 per particle, damped), gravity, drag and a soft ground, semi-implicit (symplectic) Euler,
-in particle-steps per second at steady state (100 steps per compiled call, best of 3):
+in particle-steps per second at steady state (100 steps per compiled call; the best of 5
+calls, taken round-robin over the rows so that a drift in the machine's speed during the run
+biases no row against another):
 
 - `jaxparticles`: `jp.simulate` with the system's energy-derived forces (the pair path);
 - `JAX, -grad of summed energy`: `jax.grad` of the total spring energy over `x[pairs]` (the
@@ -26,7 +28,6 @@ diffrax's default adjoint (`RecursiveCheckpointAdjoint()`, ~sqrt(2n) checkpoints
 """
 
 import argparse
-import time
 
 import diffrax
 import jax
@@ -34,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxparticles as jp
-from _timing import best_time, peak_mib
+from _timing import interleaved_best_times, peak_mib
 from baselines import native
 
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
@@ -120,18 +121,6 @@ def native_rollouts(p, springs):
     return {name: run for name, run in runs.items() if run is not None}
 
 
-def time_native(run, p, steps):
-    """Best of 3 wall times of `steps` steps, after a warm-up call; and the final positions."""
-    x0, v0 = np.asarray(p.x), np.asarray(p.v)
-    x, _ = run(x0, v0, steps)
-    best = float("inf")
-    for _ in range(3):
-        t = time.perf_counter()
-        run(x0, v0, steps)
-        best = min(best, time.perf_counter() - t)
-    return best, x
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sides", type=int, nargs="+", default=[32, 128, 512], help="cloth side: n = side^2 particles")
@@ -160,19 +149,19 @@ def main(argv=None):
             "JAX, -grad of summed energy (naive)": jax.jit(hand_rollout(p, springs, naive=True)),
             "JAX, hand-written forces": jax.jit(hand_rollout(p, springs)),
         }
-        rows = {}
-        for name, f in fwd.items():
-            rows[name] = best_time(f, *theta)
-        reference = np.asarray(fwd["JAX, hand-written forces"](*theta))
+        calls = {name: (lambda f=f: f(*theta)) for name, f in fwd.items()}
         np_steps = 10
         run_np = numpy_rollout(p, springs)
-        run_np(np.asarray(p.x), np.asarray(p.v), 1)
-        t = time.perf_counter()
-        run_np(np.asarray(p.x), np.asarray(p.v), np_steps)
-        rows["numpy, vectorised (bincount)"] = (time.perf_counter() - t) * STEPS / np_steps
-        for name, run in native_rollouts(p, springs).items():
-            rows[name], x = time_native(run, p, STEPS)
-            err = np.max(np.abs(x - reference))
+        x0, v0 = np.asarray(p.x), np.asarray(p.v)
+        calls["numpy, vectorised (bincount)"] = lambda: run_np(x0, v0, np_steps)
+        natives = native_rollouts(p, springs)
+        for name, run in natives.items():
+            calls[name] = lambda run=run: run(x0, v0, STEPS)
+        rows = interleaved_best_times(calls)
+        rows["numpy, vectorised (bincount)"] *= STEPS / np_steps
+        reference = np.asarray(fwd["JAX, hand-written forces"](*theta))
+        for name, run in natives.items():
+            err = np.max(np.abs(run(x0, v0, STEPS)[0] - reference))
             # float32 rounding, amplified by the cloth hitting the stiff ground, leaves ~1e-2 m
             assert err < 0.03, f"{name}: final positions differ from the JAX baseline by {err:.2e} m"
         t_ref = rows["JAX, hand-written forces"]
@@ -187,22 +176,26 @@ def main(argv=None):
         hand = hand_rollout(p, springs, remat=True)
         loss_hand = lambda th: jnp.mean((hand(th[0], th[1]) - target) ** 2)
         th = jnp.stack(theta)
-        t_fwd = {
-            "pairs": best_time(jax.jit(lambda th: loss_ours(th)), th),
-            "grid": best_time(jax.jit(lambda th: loss_ours(th, grid=True)), th),
-            "hand": best_time(jax.jit(loss_hand), th),
-        }
         every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
         sqrt_ckpt = diffrax.RecursiveCheckpointAdjoint()  # diffrax's default: ~sqrt(2n) checkpoints
-        for name, g, base in (
-            ("jaxparticles pairs, sqrt(2n) checkpoints", jax.jit(jax.grad(lambda th: loss_ours(th, sqrt_ckpt))), "pairs"),
-            ("jaxparticles pairs, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, every_step))), "pairs"),
-            ("jaxparticles grid, sqrt(2n) checkpoints", jax.jit(jax.grad(lambda th: loss_ours(th, sqrt_ckpt, grid=True))), "grid"),
-            ("jaxparticles grid, checkpoint every step", jax.jit(jax.grad(lambda th: loss_ours(th, every_step, grid=True))), "grid"),
-            ("JAX hand-written scan, checkpoint per step", jax.jit(jax.grad(loss_hand)), "hand"),
-        ):
-            t = best_time(g, th)
-            print(f"{'gradient: ' + name:<54}{n:>8} particles {t / t_fwd[base]:>6.2f}x forward   peak {peak_mib(g.lower(th).compile()):>9.1f} MiB", flush=True)
+        fns = {
+            "pairs": jax.jit(lambda th: loss_ours(th)),
+            "grid": jax.jit(lambda th: loss_ours(th, grid=True)),
+            "hand": jax.jit(loss_hand),
+        }
+        gradients = (
+            ("jaxparticles pairs, sqrt(2n) checkpoints", lambda th: loss_ours(th, sqrt_ckpt), "pairs"),
+            ("jaxparticles pairs, checkpoint every step", lambda th: loss_ours(th, every_step), "pairs"),
+            ("jaxparticles grid, sqrt(2n) checkpoints", lambda th: loss_ours(th, sqrt_ckpt, grid=True), "grid"),
+            ("jaxparticles grid, checkpoint every step", lambda th: loss_ours(th, every_step, grid=True), "grid"),
+            ("JAX hand-written scan, checkpoint per step", loss_hand, "hand"),
+        )
+        for name, loss, _ in gradients:
+            fns[name] = jax.jit(jax.grad(loss))
+        times = interleaved_best_times({name: (lambda f=f: f(th)) for name, f in fns.items()})
+        for name, _, base in gradients:
+            peak = peak_mib(fns[name].lower(th).compile())
+            print(f"{'gradient: ' + name:<54}{n:>8} particles {times[name] / times[base]:>6.2f}x forward   peak {peak:>9.1f} MiB", flush=True)
         print()
 
 
