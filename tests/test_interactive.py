@@ -51,9 +51,13 @@ def test_drag_pulls_the_grabbed_particle_to_the_pointer_and_release_lets_it_fall
     assert np.linalg.norm(pulled - pointer) < 0.15 * np.linalg.norm(start - pointer)
     _mouse(sim, "button_release_event", pointer)
     assert sim.grabbed is None and float(sim.mouse.active) == 0.0
-    for _ in range(5):
+    # Released, it falls: after 10 frames (0.33 s) it is well below where it was held. (Not
+    # sooner: on the stiff mouse spring the end oscillates, and its vertical velocity at release,
+    # up to ~1.5 m/s either way, depends on float32 rounding; within 5 frames it had fallen 0.03
+    # or 0.1 m depending on the order of the spring force's sums.)
+    for _ in range(10):
         sim.frame()
-    assert sim.particles.x[end, 1] < pulled[1] - 0.05  # released: it falls
+    assert sim.particles.x[end, 1] < pulled[1] - 0.2
     assert sim.particles.v[end, 1] < 0.0
     assert interactive.TRACES[0] == traces  # the first frame's compiled step served all of it
 
