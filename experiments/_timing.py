@@ -7,13 +7,7 @@ import jax
 
 def best_time(f, *args, repeats=3):
     """The best of `repeats` wall times (s) of `f(*args)`, after one warm-up call (compilation)."""
-    jax.block_until_ready(f(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
+    return interleaved_best_times({"f": lambda: f(*args)}, repeats)["f"]
 
 
 def interleaved_best_times(calls, repeats=5):

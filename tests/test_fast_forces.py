@@ -16,6 +16,11 @@ def _state(p, key, scale=0.05):
     return jp.Particles(p.x + scale * jax.random.normal(kx, p.x.shape), jax.random.normal(kv, p.x.shape), p.m, p.pinned)
 
 
+def _without_tables(springs):
+    """The same springs without their incidence tables: the segment-sum (scatter) path."""
+    return eqx.tree_at(lambda s: s.incidence, springs, None, is_leaf=lambda v: v is None)
+
+
 def _energy_forces(system, p):
     """-dU/dx - dD/dv from the totals the forces declare, with one global jax.grad each."""
     potential = lambda x: sum(f.potential_energy(x, p.m, 0.0) for f in system.forces + system.colliders if isinstance(f, jp.AbstractPotential))
@@ -113,11 +118,10 @@ def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
     theta = tuple(jnp.asarray(rng.uniform(lo, hi, s)) for lo, hi in ((20.0, 80.0), (0.1, 0.9), (0.05, 0.4)))
     q = _state(p, jax.random.key(8))
     where = lambda g: (g.stiffness, g.damping, g.rest_length)
-    no_tables = lambda g: eqx.tree_at(lambda g: g.incidence, g, None, is_leaf=lambda v: v is None)
 
     def force(theta, tables=True, reverse=False):
         g = eqx.tree_at(where, springs, theta)
-        system = jp.System([g if tables else no_tables(g)])
+        system = jp.System([g if tables else _without_tables(g)])
         return (system._for_reverse_mode() if reverse else system).force(q)
 
     reference = _energy_forces(jp.System([eqx.tree_at(where, springs, theta)]), q)
@@ -283,7 +287,7 @@ def test_incidence_gather_equals_the_scatter_it_replaces(x64):
     # The whole force, and its Jacobians, against the same springs without the tables.
     springs = jp.Springs(pairs, stiffness=jnp.asarray(rng.uniform(1, 2, pairs.shape[0])), damping=0.3, rest_length=0.1)
     assert springs.incidence is not None
-    scattered = eqx.tree_at(lambda s: s.incidence, springs, None, is_leaf=lambda v: v is None)
+    scattered = _without_tables(springs)
     q = jp.Particles(jnp.asarray(rng.normal(size=(n, 3))), jnp.asarray(rng.normal(size=(n, 3))), jnp.ones(n))
     force = lambda s, x, v: jp.System([s]).force(jp.Particles(x, v, q.m))
     np.testing.assert_allclose(force(springs, q.x, q.v), force(scattered, q.x, q.v), rtol=1e-13, atol=1e-13)

@@ -36,7 +36,7 @@ class PairIncidence(eqx.Module):
         if p is None:
             return None
         p = p.astype(np.int64).reshape(-1, 2)
-        n = int(p.max()) + 1 if p.size else 0
+        n = _particle_count(p)
         return cls(_table(p[:, 0], n), _table(p[:, 1], n))
 
     @property
@@ -67,11 +67,16 @@ class PairIncidence(eqx.Module):
             used = table < p.shape[0]
             s = table[used]
             owner = np.broadcast_to(np.arange(table.shape[1]), table.shape)[used]
-            ok = (s.size == p.shape[0] and table.shape[1] == (int(p.max()) + 1 if p.size else 0)
+            ok = (s.size == p.shape[0] and table.shape[1] == _particle_count(p)
                   and np.all(p[s, col] == owner) and np.all(np.bincount(s, minlength=p.shape[0]) == 1))
             if not ok:
                 return "the incidence tables do not match the pairs (were the pairs replaced after construction?)"
         return None
+
+
+def _particle_count(pairs: np.ndarray) -> int:
+    """Particles the tables of concrete `pairs` `(S, 2)` cover: `max(pairs) + 1` (0 for none)."""
+    return int(pairs.max()) + 1 if pairs.size else 0
 
 
 def _table(ends: np.ndarray, n: int) -> np.ndarray:
