@@ -301,27 +301,62 @@ A `custom_vjp` has no forward mode, so `simulate` uses it only with a reverse-on
 and an explicit solver."""
 
 
-def _grid_scatter(g, grads, like):
+def _grid_scatter(g, grads, like, nodes=False):
     """`F[q] -= a`, `F[q + o] += a` for every family's per-pair values `a` `(d, *region)`, on a
-    grid shaped like `like` `(d, *shape)`: in-place adds into shifted slices."""
+    grid shaped like `like`: `(d, *shape)`, or with `nodes` the `_to_nodes` layout. In-place
+    adds into shifted slices."""
     F = jnp.zeros_like(like)
     for off, a_k in zip(g.offsets, grads):
         a, b = grid_region(g.shape, off)
-        F = F.at[(slice(None),) + a].add(-a_k).at[(slice(None),) + b].add(a_k)
+        if nodes:
+            a, b, a_k = _at_nodes(a), _at_nodes(b), jnp.moveaxis(a_k, 0, 1)
+        else:
+            a, b = (slice(None),) + a, (slice(None),) + b
+        F = F.at[a].add(-a_k).at[b].add(a_k)
     return F
+
+
+def _to_nodes(g, x):
+    """`(N, d)` particle values as a grid with the components second, `(shape[0], d, *shape[1:])`.
+
+    XLA:CPU splits each kernel over its threads along the outermost axis: components first,
+    `(d, *shape)`, that is the 3 components, 2:1 on two threads. With the grid's first axis
+    outermost the forward grid path was 1.20-1.24x faster (16k and 262k-particle cloths, the
+    same values bit for bit; in-process A/B)."""
+    return jnp.moveaxis(x.reshape(*g.shape, x.shape[1]), -1, 1)
+
+
+def _at_nodes(region):
+    """The slices `region` of the grid (`grid_region`) as an index of the `_to_nodes` layout."""
+    return (region[0], slice(None)) + tuple(region[1:])
+
+
+def _node_separations(g, X):
+    """`g.separations` on the `_to_nodes` layout `X`, each given as `(d, *region)` (a view: XLA
+    computes it in the nodes layout)."""
+    out = []
+    for off in g.offsets:
+        a, b = grid_region(g.shape, off)
+        out.append(jnp.moveaxis(X[_at_nodes(a)] - X[_at_nodes(b)], 1, 0))
+    return out
 
 
 def _grid_force(g, x, v, t):
     """`-∂(U + D)/∂(x, v)` of a grid interaction: per-pair gradients with respect to each pair's
-    own separation, added into the two shifted slices of a `(d, *shape)` force grid (in place),
-    then back to `(N, d)`. (`jax.grad` of the slices themselves gives a sum of pads, which
-    XLA:CPU fused into one slow loop: 3-5x slower.)"""
-    X, V = g.to_grid(x), g.to_grid(v)
-    grads = [_pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(zip(g.separations(X), g.separations(V)))]
-    return _grid_scatter(g, grads, X).reshape(x.shape[1], x.shape[0]).T
+    own separation, added into the two shifted slices of a force grid (in place, `_to_nodes`
+    layout), then back to `(N, d)`. (`jax.grad` of the slices themselves gives a sum of pads,
+    which XLA:CPU fused into one slow loop: 3-5x slower. So did a sum of zero-padded per-pair
+    values written out, or of slices of them computed on a padded grid: 1.7-2.9x slower.)"""
+    X, V = _to_nodes(g, x), _to_nodes(g, v)
+    pairs = zip(_node_separations(g, X), _node_separations(g, V))
+    grads = [_pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(pairs)]
+    F = _grid_scatter(g, grads, X, nodes=True)
+    return jnp.moveaxis(F, 1, -1).reshape(x.shape)
 
 
 def _grid_pullback(arrays, static, x, v, t, c):
+    # Components first, `(d, *shape)`: the `_to_nodes` layout here made the gradient of a
+    # 100-step rollout 1.3x slower at 16k (0.92x at 262k).
     g = eqx.combine(arrays, static)
     X, V, C = g.to_grid(x), g.to_grid(v), g.to_grid(c)
 

@@ -190,6 +190,24 @@ def test_grid_path_equals_minus_grad_of_the_total_energy_and_the_pair_path(x64):
     np.testing.assert_allclose(jp.System([grid]).force(q), lecture, rtol=1e-10, atol=1e-10)
 
 
+def test_grid_path_on_one_and_three_dimensional_grids_equals_minus_grad_and_the_pair_path(x64):
+    # The grid path lays a grid out with its first axis outermost: check it on a 1-D chain of
+    # planar particles (per-spring rest lengths, two families) and on a 3-D lattice, forward and
+    # through the reverse rule.
+    x = jnp.stack([jnp.linspace(0.0, 1.0, 6), 0.1 * jnp.sin(jnp.arange(6.0))], axis=1)
+    chain = jp.GridSprings((6,), [(1,), (2,)], [30.0, 20.0], 0.4, [0.1 + 0.01 * jnp.arange(5.0), 0.3])
+    p, lattice = jp.scenes.lattice(nx=2, ny=3, nz=4, layout="grid")
+    cases = [(jp.System([chain]), jp.Particles(x, jnp.cos(x))), (lattice, _state(p, jax.random.key(8), scale=0.02))]
+    for system, q in cases:
+        grid = next(f for f in system.forces if isinstance(f, jp.GridSprings))
+        expected = _energy_forces(system, q)
+        np.testing.assert_allclose(system.force(q), expected, rtol=1e-12, atol=1e-12)
+        as_pairs = jp.System([grid.to_springs() if f is grid else f for f in system.forces])
+        np.testing.assert_allclose(system.force(q), as_pairs.force(q), rtol=1e-12, atol=1e-12)
+        state = lambda s: lambda x: s.force(jp.Particles(x, q.v, q.m, q.pinned))
+        np.testing.assert_allclose(jax.jacrev(state(system._for_reverse_mode()))(q.x), jax.jacfwd(state(system))(q.x), rtol=1e-10, atol=1e-9)
+
+
 def test_grid_scenes_have_the_same_springs_as_the_pair_scenes():
     for build, kw in ((jp.scenes.cloth, dict(nx=6, ny=4, shear=True, bend=True)), (jp.scenes.lattice, dict(nx=3, ny=4, nz=5))):
         _, pairs = build(**kw)
