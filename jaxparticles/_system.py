@@ -321,8 +321,8 @@ def _to_nodes(g, x):
 
     XLA:CPU splits each kernel over its threads along the outermost axis: components first,
     `(d, *shape)`, that is the 3 components, 2:1 on two threads. With the grid's first axis
-    outermost the forward grid path was 1.20-1.24x faster (16k and 262k-particle cloths, the
-    same values bit for bit; in-process A/B)."""
+    outermost the forward grid path was 1.17-1.20x faster on a 262k-particle cloth and
+    1.0-1.07x on a 16k one (the same values bit for bit; in-process A/B)."""
     return jnp.moveaxis(x.reshape(*g.shape, x.shape[1]), -1, 1)
 
 
@@ -356,7 +356,7 @@ def _grid_force(g, x, v, t):
 
 def _grid_pullback(arrays, static, x, v, t, c):
     # Components first, `(d, *shape)`: the `_to_nodes` layout here made the gradient of a
-    # 100-step rollout 1.3x slower at 16k (0.92x at 262k).
+    # 100-step rollout 1.31x slower at 16k particles and 1.09x at 262k.
     g = eqx.combine(arrays, static)
     X, V, C = g.to_grid(x), g.to_grid(v), g.to_grid(c)
 
