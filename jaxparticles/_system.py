@@ -279,13 +279,28 @@ def _with_reverse_rule(plain, pullback):
     return apply
 
 
+def _computed_once(a):
+    """`a` itself where finite (a non-finite value becomes NaN), written as the elementwise
+    division `a / (1 + 0 a)`. XLA:CPU does not copy a division into the fusions that consume it
+    when they read each element several times (gathers), so `a` and whatever produced it are
+    computed once into a buffer. (`jax.lax.optimization_barrier` would say so directly, but
+    XLA:CPU removes it before fusing.) Without it, the reverse pass evaluated a force's
+    cotangent (from the solver's state cotangents and the masses) again at each of the ~12
+    reads of every particle's value."""
+    return a / (1.0 + 0.0 * a)
+
+
 def _pair_pullback(arrays, static, x, v, t, c):
     g = eqx.combine(arrays, static)
     local = lambda arrays, l, l_dot, t: _pair_terms(eqx.combine(arrays, static), l, l_dot, t)
     _, pullback = jax.vjp(local, arrays, _differences(g, x), _differences(g, v), t)
-    c_arrays, c_l, c_l_dot, c_t = pullback(-_differences(g, c))
+    c_arrays, c_l, c_l_dot, c_t = pullback(-_differences(g, _computed_once(c)))
     # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's scatter, negated).
-    n = x.shape[0]
+    n, d = x.shape
+    if _by_component(g):
+        # Both cotangents added in one pass over the incidence tables, `(2d, S)` rows.
+        both = -_add_to_particles(g, jnp.concatenate([c_l, c_l_dot]), n)
+        return c_arrays, both[:, :d], both[:, d:], c_t
     return c_arrays, -_add_to_particles(g, c_l, n), -_add_to_particles(g, c_l_dot, n), c_t
 
 
