@@ -284,9 +284,10 @@ def _computed_once(a):
     division `a / (1 + 0 a)`. XLA:CPU does not copy a division into the fusions that consume it
     when they read each element several times (gathers), so `a` and whatever produced it are
     computed once into a buffer. (`jax.lax.optimization_barrier` would say so directly, but
-    XLA:CPU removes it before fusing.) Without it, the reverse pass evaluated a force's
-    cotangent (from the solver's state cotangents and the masses) again at each of the ~12
-    reads of every particle's value."""
+    XLA:CPU removes it before fusing.) Without it, the pair path's reverse pass evaluated the
+    force's cotangent (from the solver's state cotangents and the masses) again at every read of
+    a particle's value, one per pair it is in (~12 in a cloth): with it the gradient of a 100-step
+    rollout of a 16k-particle cloth was 1.08x faster (in-process A/B)."""
     return a / (1.0 + 0.0 * a)
 
 
