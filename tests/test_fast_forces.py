@@ -100,17 +100,22 @@ def test_reverse_mode_pair_rule_equals_jax_derivatives_of_the_pair_path(x64):
     np.testing.assert_allclose(jax.jacrev(fast)(theta), jax.jacfwd(plain)(theta), rtol=1e-11, atol=1e-12)
     loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
     np.testing.assert_allclose(jax.jacrev(jax.grad(loss(fast)))(theta), jax.jacfwd(jax.jacfwd(loss(plain)))(theta), rtol=1e-10)
+    # In x and v, with the springs' incidence tables (one pass adds both cotangents back) and
+    # without them (segment sums per cotangent).
+    no_tables = eqx.tree_at(lambda s: s.forces[1], system, _without_tables(system.forces[1]))
     for argnum in (0, 1):
         state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
         expected = jax.jacfwd(state(system), argnum)(q.x, q.v)
-        np.testing.assert_allclose(jax.jacrev(state(reverse(system)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+        for s in (system, no_tables):
+            np.testing.assert_allclose(jax.jacrev(state(reverse(s)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
 
 
 def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
     # Springs with tables evaluate each pair's terms one pair at a time (vmap over the pairs):
     # per-spring stiffness, damping and rest length must follow their own spring, in the force
     # and in the reverse rule's parameter cotangents; against the same springs without tables
-    # (segment sums over the whole (S, d) arrays) and the global -grad of the energy.
+    # (segment sums over the whole (S, d) arrays) and the global -grad of the energy; the
+    # reverse rule is checked with and without tables (its two ways of adding cotangents back).
     p, system = jp.scenes.cloth(nx=4, ny=3, shear=True, bend=True)
     springs = system.forces[1]
     s = springs.pairs.shape[0]
@@ -128,7 +133,8 @@ def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
     np.testing.assert_allclose(force(theta), reference, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(force(theta, tables=False), reference, rtol=1e-12, atol=1e-12)
     expected = jax.jacfwd(lambda th: force(th, tables=False))(theta)
-    for got in (jax.jacrev(lambda th: force(th, reverse=True))(theta), jax.jacrev(force)(theta)):
+    reverse_rules = (jax.jacrev(lambda th: force(th, reverse=True))(theta), jax.jacrev(lambda th: force(th, tables=False, reverse=True))(theta))
+    for got in reverse_rules + (jax.jacrev(force)(theta),):
         for a, b in zip(got, expected):
             np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
 
