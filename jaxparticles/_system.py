@@ -297,12 +297,11 @@ def _pair_pullback(arrays, static, x, v, t, c):
     _, pullback = jax.vjp(local, arrays, _differences(g, x), _differences(g, v), t)
     c_arrays, c_l, c_l_dot, c_t = pullback(-_differences(g, _computed_once(c)))
     # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's scatter, negated).
+    # Both cotangents added in one `_add_to_particles`, as `2d` components: with incidence tables
+    # that is one pass over the tables (faster than two), otherwise the same segment sums.
     n, d = x.shape
-    if _by_component(g):
-        # Both cotangents added in one pass over the incidence tables, `(2d, S)` rows.
-        both = -_add_to_particles(g, jnp.concatenate([c_l, c_l_dot]), n)
-        return c_arrays, both[:, :d], both[:, d:], c_t
-    return c_arrays, -_add_to_particles(g, c_l, n), -_add_to_particles(g, c_l_dot, n), c_t
+    both = -_add_to_particles(g, jnp.concatenate([c_l, c_l_dot], axis=0 if _by_component(g) else 1), n)
+    return c_arrays, both[:, :d], both[:, d:], c_t
 
 
 _pair_force_reverse = _with_reverse_rule(_pair_force, _pair_pullback)

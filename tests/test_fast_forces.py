@@ -101,7 +101,7 @@ def test_reverse_mode_pair_rule_equals_jax_derivatives_of_the_pair_path(x64):
     loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
     np.testing.assert_allclose(jax.jacrev(jax.grad(loss(fast)))(theta), jax.jacfwd(jax.jacfwd(loss(plain)))(theta), rtol=1e-10)
     # In x and v, with the springs' incidence tables (one pass adds both cotangents back) and
-    # without them (segment sums per cotangent).
+    # without them (segment sums).
     no_tables = eqx.tree_at(lambda s: s.forces[1], system, _without_tables(system.forces[1]))
     for argnum in (0, 1):
         state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
