@@ -8,7 +8,7 @@ diffrax adjoint (reverse mode: RecursiveCheckpoint, Direct, Backsolve; forward m
 (relative step 1e-4, Richardson-extrapolated). Prints the largest relative error over the three entries and the time
 of one gradient (after compilation); and the largest relative difference from the forward-mode
 gradient of the same solve (exact for the discrete solve, so this column shows an adjoint's own
-error below the finite differences' ~1e-9).
+error below the finite differences' ~1e-9-1e-8).
 
 Discretise-then-differentiate adjoints (RecursiveCheckpoint, Direct, ForwardMode) give the
 exact gradient of the discrete solve, so they agree with finite differences to round-off.
