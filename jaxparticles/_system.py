@@ -237,7 +237,8 @@ def _pair_terms(g, l, l_dot, t):
 
 def _add_to_particles(g, a, n):
     """`f_j += a_s`, `f_i -= a_s` for every pair `s = (i, j)` of `g`, into `n` particles, from
-    per-pair values laid out as `_differences` gives them.
+    per-pair values laid out as `_differences` gives them (components-first, also as a sequence
+    of rows).
 
     With the force's `incidence` tables each particle gathers its own pairs; otherwise two
     scalar segment sums per component (faster here than one over the concatenated ends, and far
@@ -297,14 +298,12 @@ def _pair_pullback(arrays, static, x, v, t, c):
     _, pullback = jax.vjp(local, arrays, _differences(g, x), _differences(g, v), t)
     c_arrays, c_l, c_l_dot, c_t = pullback(-_differences(g, _computed_once(c)))
     # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's scatter, negated).
-    # Both cotangents added in one pass, as `2d` components: with incidence tables one pass over
-    # the tables (faster than two), given as `2d` rows (see `accumulate_by_component`);
-    # otherwise the same segment sums.
+    # Both cotangents added in one `_add_to_particles`, as `2d` components: with incidence tables
+    # that is one pass over the tables (faster than two), given as `2d` rows (see
+    # `PairIncidence.accumulate_by_component`); otherwise the same segment sums.
     n, d = x.shape
-    if _by_component(g):
-        both = -g.incidence.accumulate_by_component([*c_l, *c_l_dot], n)
-    else:
-        both = -_add_to_particles(g, jnp.concatenate([c_l, c_l_dot], axis=1), n)
+    both = [*c_l, *c_l_dot] if _by_component(g) else jnp.concatenate([c_l, c_l_dot], axis=1)
+    both = -_add_to_particles(g, both, n)
     return c_arrays, both[:, :d], both[:, d:], c_t
 
 

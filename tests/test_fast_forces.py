@@ -308,6 +308,9 @@ def test_incidence_gather_equals_the_scatter_it_replaces(x64):
     incidence = jp.PairIncidence.build(pairs)
     expected = jax.ops.segment_sum(a, pairs[:, 1], n) - jax.ops.segment_sum(a, pairs[:, 0], n)
     np.testing.assert_allclose(incidence.accumulate(a, n), expected, rtol=1e-14, atol=1e-14)
+    # The same per-pair values given components-first, as a (d, S) array or as d rows (S,).
+    np.testing.assert_allclose(incidence.accumulate_by_component(a.T, n), expected, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(incidence.accumulate_by_component(list(a.T), n), expected, rtol=1e-14, atol=1e-14)
     # The whole force, and its Jacobians, against the same springs without the tables.
     springs = jp.Springs(pairs, stiffness=jnp.asarray(rng.uniform(1, 2, pairs.shape[0])), damping=0.3, rest_length=0.1)
     assert springs.incidence is not None
