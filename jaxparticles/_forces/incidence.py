@@ -60,7 +60,7 @@ class PairIncidence(eqx.Module):
         their own, split evenly over its threads; one padded `(d, S + 1)` block is split along
         its `d` rows (2:1 for 3 components on two threads). Per row, `simulate` on a
         262k-particle cloth was 1.21x faster and its gradient 1.09-1.12x (1.05-1.07x and
-        1.04-1.05x at 16k; in-process A/B)."""
+        1.04-1.05x at 16k) while the machine was slow, 1.00-1.05x when it was faster (in-process A/B)."""
         zero = jnp.zeros((1,), a[0].dtype)
         rows = [jnp.concatenate([row, zero]) for row in a]
         f = jnp.stack([jnp.sum(row[self.second], 0) - jnp.sum(row[self.first], 0) for row in rows], axis=1)

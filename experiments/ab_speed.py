@@ -1,0 +1,101 @@
+"""In-process A/B of `jp.simulate`'s speed: this checkout against an earlier commit.
+
+Timing noise on a small shared machine is larger than the gains a change to the force paths
+brings (the same benchmark row moves by up to ~1.7x between runs, and not uniformly across
+rows). Compiling both versions of the package in one process and timing them round-robin cancels
+the machine's drift, so the ratio of the two is what decides a change. The earlier version is
+unpacked from git (`git archive REV jaxparticles`) into a temporary directory and imported as
+`jaxparticles_old` (its absolute self-imports renamed).
+
+The workload is the benchmark's (`experiments/benchmark.py`): a float32 cloth of `side x side`
+particles, ~6 damped springs per particle, gravity, drag and a soft ground, 100 symplectic Euler
+steps per call; and the gradient of its 100-step loss with respect to (stiffness, damping), with a
+checkpoint at every step. Prints each time (best of `--rounds`) and the ratios old/new (> 1: this
+checkout is faster).
+
+    python experiments/ab_speed.py HEAD~1                      # 16k cloth, pair path
+    python experiments/ab_speed.py HEAD~1 --side 512 --layout grid --rounds 5
+"""
+
+import argparse
+import importlib
+import io
+import pathlib
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
+
+import diffrax
+import jax
+import jax.numpy as jnp
+
+import jaxparticles as jp
+from _timing import interleaved_best_times
+from benchmark import DRAG, DT, KD, KG, KS, STEPS
+
+
+def old_package(rev, root):
+    """The `jaxparticles` package at git revision `rev`, imported as `jaxparticles_old` from a
+    copy under `root`."""
+    repo = pathlib.Path(__file__).resolve().parent.parent
+    archive = subprocess.run(["git", "archive", rev, "jaxparticles"], cwd=repo, check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        # The "data" filter (Python >= 3.11.4) refuses absolute paths and links out of `root`.
+        tar.extractall(root, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
+    src = pathlib.Path(root) / "jaxparticles"
+    dst = src.rename(pathlib.Path(root) / "jaxparticles_old")
+    for path in dst.rglob("*.py"):
+        text = path.read_text()
+        text = re.sub(r"\bimport jaxparticles as\b", "import jaxparticles_old as", text)
+        text = re.sub(r"\bfrom jaxparticles([. ])", r"from jaxparticles_old\1", text)
+        path.write_text(text)
+    sys.path.insert(0, str(root))
+    return importlib.import_module("jaxparticles_old")
+
+
+def calls_for(mod, side, layout):
+    """Zero-argument forward and gradient calls of the benchmark's cloth, built with package `mod`."""
+    p, system = mod.scenes.cloth(nx=side, ny=side, size=1.0, mass=1e-3 * side * side, stiffness=KS,
+                                 damping=KD, shear=True, bend=True, drag=DRAG, layout=layout)
+    ground = mod.Plane(jnp.array([0.0, 0.0, -0.9]), jnp.array([0.0, 0.0, 1.0]), stiffness=KG)
+    first, springs = system.forces[0], system.forces[1]
+
+    def with_params(th):
+        if layout == "grid":
+            g = mod.GridSprings(springs.shape, springs.offsets, th[0], th[1], springs.rest_length)
+        else:
+            g = mod.Springs(springs.pairs, th[0], th[1], springs.rest_length)
+        return mod.System([first, g, *system.forces[2:]], colliders=[ground])
+
+    every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
+    target = p.x + 0.01
+    loss = lambda th: jnp.mean((mod.simulate(with_params(th), p, t1=STEPS * DT, dt=DT, adjoint=every_step).x[-1] - target) ** 2)
+    fwd, grad = jax.jit(loss), jax.jit(jax.grad(loss))
+    th = jnp.array([KS, KD])
+    return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("rev", help="git revision to compare against (e.g. HEAD~1, a commit hash)")
+    ap.add_argument("--side", type=int, default=128, help="cloth side: side^2 particles (default 128: 16k)")
+    ap.add_argument("--layout", choices=["pairs", "grid"], default="pairs")
+    ap.add_argument("--rounds", type=int, default=7, help="round-robin rounds; each time is the best of them")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as root:
+        old = old_package(args.rev, root)
+        calls = {}
+        for name, mod in (("old", old), ("new", jp)):
+            for kind, call in calls_for(mod, args.side, args.layout).items():
+                calls[f"{name} {kind}"] = call
+        t = interleaved_best_times(calls, args.rounds)
+    print(f"{args.side * args.side} particles, {args.layout}, {STEPS} steps per call, best of {args.rounds} rounds")
+    for kind in ("forward", "gradient"):
+        print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
+    print(f"gradient/forward: old {t['old gradient'] / t['old forward']:.2f}x, new {t['new gradient'] / t['new forward']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
