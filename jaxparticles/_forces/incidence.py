@@ -59,8 +59,8 @@ class PairIncidence(eqx.Module):
         Each row gets its own appended zero, so XLA:CPU computes each row's values in a kernel of
         their own, split evenly over its threads; one padded `(d, S + 1)` block is split along
         its `d` rows (2:1 for 3 components on two threads). Per row, `simulate` on a
-        262k-particle cloth was 1.00-1.21x faster over five in-process A/B runs (1.00-1.07x at
-        16k; never slower)."""
+        262k-particle cloth ran 0.98-1.21x as fast over seven in-process A/B runs, its gradient
+        1.01-1.17x (1.00-1.07x and 1.01-1.05x at 16k)."""
         zero = jnp.zeros((1,), a[0].dtype)
         rows = [jnp.concatenate([row, zero]) for row in a]
         f = jnp.stack([jnp.sum(row[self.second], 0) - jnp.sum(row[self.first], 0) for row in rows], axis=1)
