@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 import jaxparticles as jp
 from _timing import interleaved_best_times
-from benchmark import DRAG, DT, KD, KG, KS, STEPS
+from benchmark import DT, KD, KS, STEPS, build, with_params
 
 
 def old_package(rev, root):
@@ -57,21 +57,10 @@ def old_package(rev, root):
 
 def calls_for(mod, side, layout):
     """Zero-argument forward and gradient calls of the benchmark's cloth, built with package `mod`."""
-    p, system = mod.scenes.cloth(nx=side, ny=side, size=1.0, mass=1e-3 * side * side, stiffness=KS,
-                                 damping=KD, shear=True, bend=True, drag=DRAG, layout=layout)
-    ground = mod.Plane(jnp.array([0.0, 0.0, -0.9]), jnp.array([0.0, 0.0, 1.0]), stiffness=KG)
-    first, springs = system.forces[0], system.forces[1]
-
-    def with_params(th):
-        if layout == "grid":
-            g = mod.GridSprings(springs.shape, springs.offsets, th[0], th[1], springs.rest_length)
-        else:
-            g = mod.Springs(springs.pairs, th[0], th[1], springs.rest_length)
-        return mod.System([first, g, *system.forces[2:]], colliders=[ground])
-
+    p, system = build(side, layout, jp=mod)
     every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
     target = p.x + 0.01
-    loss = lambda th: jnp.mean((mod.simulate(with_params(th), p, t1=STEPS * DT, dt=DT, adjoint=every_step).x[-1] - target) ** 2)
+    loss = lambda th: jnp.mean((mod.simulate(with_params(system, th[0], th[1], jp=mod), p, t1=STEPS * DT, dt=DT, adjoint=every_step).x[-1] - target) ** 2)
     fwd, grad = jax.jit(loss), jax.jit(jax.grad(loss))
     th = jnp.array([KS, KD])
     return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}

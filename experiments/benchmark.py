@@ -41,11 +41,23 @@ from baselines import native
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
 
 
-def build(side, layout="pairs"):
+def build(side, layout="pairs", jp=jp):
+    """The workload's particles and system, built with the package `jp` (`experiments/ab_speed.py`
+    passes an earlier version of it)."""
     p, system = jp.scenes.cloth(nx=side, ny=side, size=1.0, mass=1e-3 * side * side, stiffness=KS,
                                 damping=KD, shear=True, bend=True, drag=DRAG, layout=layout)
     ground = jp.Plane(jnp.array([0.0, 0.0, -0.9]), jnp.array([0.0, 0.0, 1.0]), stiffness=KG)
     return p, jp.System(system.forces, colliders=[ground])
+
+
+def with_params(system, ks, kd, jp=jp):
+    """`system` (from `build`) with its springs' stiffness and damping replaced by `ks`, `kd`."""
+    g = system.forces[1]
+    if isinstance(g, jp.GridSprings):
+        g = jp.GridSprings(g.shape, g.offsets, ks, kd, g.rest_length)
+    else:
+        g = jp.Springs(g.pairs, ks, kd, g.rest_length)
+    return jp.System([system.forces[0], g, *system.forces[2:]], system.colliders)
 
 
 def hand_step(p, springs, naive=False):
@@ -134,14 +146,9 @@ def main(argv=None):
         n = p.n
         theta = (jnp.asarray(KS), jnp.asarray(KD))
 
-        def with_params(ks, kd, grid=False):
-            s = grid_system if grid else system
-            g = s.forces[1]
-            g = jp.GridSprings(g.shape, g.offsets, ks, kd, g.rest_length) if grid else jp.Springs(g.pairs, ks, kd, g.rest_length)
-            return jp.System([s.forces[0], g, s.forces[2]], s.colliders)
-
         def ours(ks, kd, adjoint=None, grid=False):
-            return jp.simulate(with_params(ks, kd, grid), p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
+            s = with_params(grid_system if grid else system, ks, kd)
+            return jp.simulate(s, p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
 
         fwd = {
             "jaxparticles simulate, Springs (pairs)": jax.jit(ours),
