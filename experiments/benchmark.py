@@ -21,7 +21,11 @@ biases no row against another):
 Then the gradient of a 100-step rollout's loss with respect to (stiffness, damping), as a ratio
 to the forward pass, and XLA's peak memory of the compiled gradient, for `jp.simulate` with
 diffrax's default adjoint (`RecursiveCheckpointAdjoint()`, ~sqrt(2n) checkpoints) and with a checkpoint per step (jaxparticles' own default when it fits), and for the hand-written scan with
-`jax.checkpoint` on each step.
+`jax.checkpoint` on each step; and for a hand-written adjoint (`hand_adjoint`: the reverse pass
+of the hand-written rollout derived on paper, every step's state stored), the baseline of the
+gradient rows' last column: each gradient's time over the hand-written adjoint's (< 1: faster).
+On cloths of up to 4096 particles (well conditioned over 100 steps) the hand-written adjoint is
+checked against `jax.grad`.
 
     python experiments/benchmark.py                  # 1k, 16k, 262k particles
     python experiments/benchmark.py --sides 32 128 --no-gradients
@@ -101,6 +105,50 @@ def hand_rollout(p, springs, naive=False, remat=False):
         return x
 
     return run
+
+
+def hand_adjoint(p, springs, target):
+    """The gradient of the hand-written rollout's loss `mean((x_T - target)^2)` with respect to
+    `(ks, kd)`, written out by hand: a forward `lax.scan` that stores every step's state, then a
+    reverse `lax.scan` through the adjoint of each step, with the spring force's derivatives
+    derived on paper (no `jax.grad`). The best a user could do by hand in JAX: what
+    jaxparticles' reverse pass, derived from the declared energies, is measured against."""
+    i, j = springs.pairs[:, 0], springs.pairs[:, 1]
+    rest, n = springs.rest_length, p.n
+    inv_m = (p.free / p.m)[:, None]
+    step = hand_step(p, springs)
+
+    def to_particles(a):  # + at i, - at j, per component: the hand-written force's sums
+        return jnp.stack([jax.ops.segment_sum(a[:, k], i, n) - jax.ops.segment_sum(a[:, k], j, n) for k in range(a.shape[1])], 1)
+
+    def back(carry, state, ks, kd):
+        xb, vb, gks, gkd = carry
+        x, v = state
+        ab = vb + DT * xb  # cotangent of the new velocity (it also moves x)
+        c = DT * inv_m * ab  # cotangent of the force
+        xb = xb.at[:, 2].add(-KG * (x[:, 2] < -0.9) * c[:, 2])  # the soft ground
+        vb = ab - DRAG * c  # drag
+        # Each spring adds fs = -(ks (|l| - r) + kd u.l_dot) u at i and -fs at j, l = x_i - x_j.
+        l, ld, w = x[i] - x[j], v[i] - v[j], c[j] - c[i]  # w: the cotangent of a = (ks (|l| - r) + kd u.l_dot) u
+        length = jnp.sqrt(jnp.sum(l * l, -1))
+        inv = 1.0 / jnp.maximum(length, 1e-12)
+        u = l * inv[:, None]
+        u_ld, u_w = jnp.sum(u * ld, -1), jnp.sum(u * w, -1)
+        a = ks * (length - rest) + kd * u_ld
+        c_l = u_w[:, None] * (ks * u + kd * (ld - u_ld[:, None] * u) * inv[:, None]) + (a * inv)[:, None] * (w - u_w[:, None] * u)
+        c_ld = (kd * u_w)[:, None] * u
+        both = to_particles(jnp.concatenate([c_l, c_ld], 1))
+        return (xb + both[:, :3], vb + both[:, 3:], gks + jnp.sum(u_w * (length - rest)), gkd + jnp.sum(u_w * u_ld)), None
+
+    def grad(th):
+        ks, kd = th[0], th[1]
+        (x, v), states = jax.lax.scan(lambda s, _: (step(s, ks, kd), s), (p.x, p.v), None, length=STEPS)
+        xb = 2.0 * (x - target) / x.size
+        zero = jnp.zeros((), x.dtype)
+        (_, _, gks, gkd), _ = jax.lax.scan(lambda c, s: back(c, s, ks, kd), (xb, jnp.zeros_like(v), zero, zero), states, reverse=True)
+        return jnp.stack([gks, gkd])
+
+    return grad
 
 
 def numpy_rollout(p, springs):
@@ -199,10 +247,19 @@ def main(argv=None):
         )
         for name, loss, _ in gradients:
             fns[name] = jax.jit(jax.grad(loss))
+        adjoint_name = "JAX hand-written adjoint, every step stored"
+        fns[adjoint_name] = jax.jit(hand_adjoint(p, springs, target))
+        gradients += ((adjoint_name, None, "hand"),)
+        if n <= 4096:
+            # Small cloths stay well conditioned over 100 steps (larger ones buckle, and their
+            # gradient is amplified rounding): the hand-derived adjoint must be jax.grad's.
+            g_ad, g_hand = np.asarray(fns["JAX hand-written scan, checkpoint per step"](th)), np.asarray(fns[adjoint_name](th))
+            assert np.allclose(g_hand, g_ad, rtol=1e-3, atol=1e-6 * np.abs(g_ad).max()), f"hand-written adjoint {g_hand} != jax.grad {g_ad}"
         times = interleaved_best_times({name: (lambda f=f: f(th)) for name, f in fns.items()})
         for name, _, base in gradients:
             peak = peak_mib(fns[name].lower(th).compile())
-            print(f"{'gradient: ' + name:<54}{n:>8} particles {times[name] / times[base]:>6.2f}x forward   peak {peak:>9.1f} MiB", flush=True)
+            print(f"{'gradient: ' + name:<54}{n:>8} particles {times[name] / times[base]:>6.2f}x forward {times[name] * 1e3:>9.1f} ms"
+                  f" {times[name] / times[adjoint_name]:>5.2f}x hand adjoint   peak {peak:>9.1f} MiB", flush=True)
         print()
 
 
