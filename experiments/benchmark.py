@@ -21,7 +21,8 @@ biases no row against another):
 Then the gradient of a 100-step rollout's loss with respect to (stiffness, damping), as a ratio
 to the forward pass, and XLA's peak memory of the compiled gradient, for `jp.simulate` with
 diffrax's default adjoint (`RecursiveCheckpointAdjoint()`, ~sqrt(2n) checkpoints) and with a checkpoint per step (jaxparticles' own default when it fits), and for the hand-written scan with
-`jax.checkpoint` on each step; and for a hand-written adjoint (`hand_adjoint`: the reverse pass
+`jax.checkpoint` on each step; the same gradient in forward mode (`jax.jacfwd` with
+`diffrax.ForwardMode()`, one tangent per parameter); and for a hand-written adjoint (`hand_adjoint`: the reverse pass
 of the hand-written rollout derived on paper, every step's state stored), the baseline of the
 gradient rows' last column: each gradient's time over the hand-written adjoint's (< 1: faster).
 On cloths of up to 4096 particles (well conditioned over 100 steps) the hand-written adjoint is
@@ -238,18 +239,18 @@ def main(argv=None):
             "grid": jax.jit(lambda th: loss_ours(th, grid=True)),
             "hand": jax.jit(loss_hand),
         }
-        gradients = (
-            ("jaxparticles pairs, sqrt(2n) checkpoints", lambda th: loss_ours(th, sqrt_ckpt), "pairs"),
-            ("jaxparticles pairs, checkpoint every step", lambda th: loss_ours(th, every_step), "pairs"),
-            ("jaxparticles grid, sqrt(2n) checkpoints", lambda th: loss_ours(th, sqrt_ckpt, grid=True), "grid"),
-            ("jaxparticles grid, checkpoint every step", lambda th: loss_ours(th, every_step, grid=True), "grid"),
-            ("JAX hand-written scan, checkpoint per step", loss_hand, "hand"),
-        )
-        for name, loss, _ in gradients:
-            fns[name] = jax.jit(jax.grad(loss))
         adjoint_name = "JAX hand-written adjoint, every step stored"
-        fns[adjoint_name] = jax.jit(hand_adjoint(p, springs, target))
-        gradients += ((adjoint_name, None, "hand"),)
+        gradients = (  # name, gradient function, the forward pass it is a ratio to
+            ("jaxparticles pairs, sqrt(2n) checkpoints", jax.grad(lambda th: loss_ours(th, sqrt_ckpt)), "pairs"),
+            ("jaxparticles pairs, checkpoint every step", jax.grad(lambda th: loss_ours(th, every_step)), "pairs"),
+            ("jaxparticles pairs, forward mode (jacfwd)", jax.jacfwd(lambda th: loss_ours(th, diffrax.ForwardMode())), "pairs"),
+            ("jaxparticles grid, sqrt(2n) checkpoints", jax.grad(lambda th: loss_ours(th, sqrt_ckpt, grid=True)), "grid"),
+            ("jaxparticles grid, checkpoint every step", jax.grad(lambda th: loss_ours(th, every_step, grid=True)), "grid"),
+            ("JAX hand-written scan, checkpoint per step", jax.grad(loss_hand), "hand"),
+            (adjoint_name, hand_adjoint(p, springs, target), "hand"),
+        )
+        for name, grad, _ in gradients:
+            fns[name] = jax.jit(grad)
         if n <= 4096:
             # Small cloths stay well conditioned over 100 steps (larger ones buckle, and their
             # gradient is amplified rounding): the hand-derived adjoint must be jax.grad's.
