@@ -112,8 +112,9 @@ def hand_adjoint(p, springs, target):
     """The gradient of the hand-written rollout's loss `mean((x_T - target)^2)` with respect to
     `(ks, kd)`, written out by hand: a forward `lax.scan` that stores every step's state, then a
     reverse `lax.scan` through the adjoint of each step, with the spring force's derivatives
-    derived on paper (no `jax.grad`). The best a user could do by hand in JAX: what
-    jaxparticles' reverse pass, derived from the declared energies, is measured against."""
+    derived on paper (no `jax.grad`), adding into the particles with scalar segment sums like the
+    hand-written forces: a user's own gradient in JAX, which jaxparticles' reverse pass (derived
+    from the declared energies) is measured against."""
     i, j = springs.pairs[:, 0], springs.pairs[:, 1]
     rest, n = springs.rest_length, p.n
     inv_m = (p.free / p.m)[:, None]
@@ -130,7 +131,7 @@ def hand_adjoint(p, springs, target):
         xb = xb.at[:, 2].add(-KG * (x[:, 2] < -0.9) * c[:, 2])  # the soft ground
         vb = ab - DRAG * c  # drag
         # Each spring adds fs = -(ks (|l| - r) + kd u.l_dot) u at i and -fs at j, l = x_i - x_j.
-        l, ld, w = x[i] - x[j], v[i] - v[j], c[j] - c[i]  # w: the cotangent of a = (ks (|l| - r) + kd u.l_dot) u
+        l, ld, w = x[i] - x[j], v[i] - v[j], c[j] - c[i]  # w: the cotangent of -fs
         length = jnp.sqrt(jnp.sum(l * l, -1))
         inv = 1.0 / jnp.maximum(length, 1e-12)
         u = l * inv[:, None]
