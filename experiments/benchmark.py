@@ -25,8 +25,8 @@ diffrax's default adjoint (`RecursiveCheckpointAdjoint()`, ~sqrt(2n) checkpoints
 `diffrax.ForwardMode()`, one tangent per parameter); and for a hand-written adjoint (`hand_adjoint`: the reverse pass
 of the hand-written rollout derived on paper, every step's state stored), the baseline of the
 gradient rows' last column: each gradient's time over the hand-written adjoint's (< 1: faster).
-On cloths of up to 4096 particles (well conditioned over 100 steps) the hand-written adjoint is
-checked against `jax.grad`.
+On cloths of up to 1024 particles (well conditioned over 100 steps in float32) the hand-written
+adjoint is checked against `jax.grad`.
 
     python experiments/benchmark.py                  # 1k, 16k, 262k particles
     python experiments/benchmark.py --sides 32 128 --no-gradients
@@ -252,9 +252,10 @@ def main(argv=None):
         )
         for name, grad, _ in gradients:
             fns[name] = jax.jit(grad)
-        if n <= 4096:
-            # Small cloths stay well conditioned over 100 steps (larger ones buckle, and their
-            # gradient is amplified rounding): the hand-derived adjoint must be jax.grad's.
+        if n <= 1024:
+            # Small cloths stay well conditioned over 100 steps in float32 (from 4096 particles
+            # on they buckle, and their gradient is amplified rounding: there the two agree in
+            # float64 only): the hand-derived adjoint must be jax.grad's.
             g_ad, g_hand = np.asarray(fns["JAX hand-written scan, checkpoint per step"](th)), np.asarray(fns[adjoint_name](th))
             assert np.allclose(g_hand, g_ad, rtol=1e-3, atol=1e-6 * np.abs(g_ad).max()), f"hand-written adjoint {g_hand} != jax.grad {g_ad}"
         times = interleaved_best_times({name: (lambda f=f: f(th)) for name, f in fns.items()})
