@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 import jaxparticles as jp
 from _timing import interleaved_best_times
-from benchmark import DT, KD, KS, STEPS, build, with_params
+from benchmark import KD, KS, STEPS, build, final_positions, loss
 
 
 def old_package(rev, root):
@@ -59,9 +59,8 @@ def calls_for(mod, side, layout):
     """Zero-argument forward and gradient calls of the benchmark's cloth, built with package `mod`."""
     p, system = build(side, layout, jp=mod)
     every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
-    target = p.x + 0.01
-    loss = lambda th: jnp.mean((mod.simulate(with_params(system, th[0], th[1], jp=mod), p, t1=STEPS * DT, dt=DT, adjoint=every_step).x[-1] - target) ** 2)
-    fwd, grad = jax.jit(loss), jax.jit(jax.grad(loss))
+    rollout_loss = lambda th: loss(final_positions(system, p, th[0], th[1], every_step, jp=mod), p)
+    fwd, grad = jax.jit(rollout_loss), jax.jit(jax.grad(rollout_loss))
     th = jnp.array([KS, KD])
     return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}
 

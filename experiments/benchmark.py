@@ -44,6 +44,7 @@ from _timing import interleaved_best_times, peak_mib
 from baselines import native
 
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
+TARGET_SHIFT = 0.01  # the gradient rows' loss: distance of the final positions from p.x + this (m)
 
 
 def build(side, layout="pairs", jp=jp):
@@ -63,6 +64,23 @@ def with_params(system, ks, kd, jp=jp):
     else:
         g = jp.Springs(g.pairs, ks, kd, g.rest_length)
     return jp.System([system.forces[0], g, *system.forces[2:]], system.colliders)
+
+
+def final_positions(system, p, ks, kd, adjoint=None, jp=jp):
+    """`x` after `STEPS` steps of `jp.simulate` of `system` (from `build`) with stiffness `ks` and
+    damping `kd`."""
+    return jp.simulate(with_params(system, ks, kd, jp=jp), p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
+
+
+def loss(x, p):
+    """The gradient rows' loss of final positions `x`: mean squared distance from `p.x + TARGET_SHIFT`."""
+    return jnp.mean((x - (p.x + TARGET_SHIFT)) ** 2)
+
+
+def to_particles(a, i, j, n):
+    """`+a_s` at `i_s`, `-a_s` at `j_s` for every pair `s`, per component: the hand-written
+    baselines' scalar segment sums, `(S, d)` -> `(n, d)`."""
+    return jnp.stack([jax.ops.segment_sum(a[:, k], i, n) - jax.ops.segment_sum(a[:, k], j, n) for k in range(a.shape[1])], 1)
 
 
 def hand_step(p, springs, naive=False):
@@ -85,7 +103,7 @@ def hand_step(p, springs, naive=False):
         length = jnp.sqrt(jnp.sum(l * l, -1))
         u = l / jnp.maximum(length, 1e-12)[:, None]
         fs = -(ks * (length - rest) + kd * jnp.sum(ld * u, -1))[:, None] * u
-        return jnp.stack([jax.ops.segment_sum(fs[:, k], i, n) - jax.ops.segment_sum(fs[:, k], j, n) for k in range(3)], 1)
+        return to_particles(fs, i, j, n)
 
     def step(state, ks, kd):
         x, v = state
@@ -108,8 +126,8 @@ def hand_rollout(p, springs, naive=False, remat=False):
     return run
 
 
-def hand_adjoint(p, springs, target):
-    """The gradient of the hand-written rollout's loss `mean((x_T - target)^2)` with respect to
+def hand_adjoint(p, springs):
+    """The gradient of the hand-written rollout's `loss` with respect to
     `(ks, kd)`, written out by hand: a forward `lax.scan` that stores every step's state, then a
     reverse `lax.scan` through the adjoint of each step, with the spring force's derivatives
     derived on paper (no `jax.grad`), adding into the particles with scalar segment sums like the
@@ -119,9 +137,6 @@ def hand_adjoint(p, springs, target):
     rest, n = springs.rest_length, p.n
     inv_m = (p.free / p.m)[:, None]
     step = hand_step(p, springs)
-
-    def to_particles(a):  # + at i, - at j, per component: the hand-written force's sums
-        return jnp.stack([jax.ops.segment_sum(a[:, k], i, n) - jax.ops.segment_sum(a[:, k], j, n) for k in range(a.shape[1])], 1)
 
     def back(carry, state, ks, kd):
         xb, vb, gks, gkd = carry
@@ -139,13 +154,13 @@ def hand_adjoint(p, springs, target):
         a = ks * (length - rest) + kd * u_ld
         c_l = u_w[:, None] * (ks * u + kd * (ld - u_ld[:, None] * u) * inv[:, None]) + (a * inv)[:, None] * (w - u_w[:, None] * u)
         c_ld = (kd * u_w)[:, None] * u
-        both = to_particles(jnp.concatenate([c_l, c_ld], 1))
+        both = to_particles(jnp.concatenate([c_l, c_ld], 1), i, j, n)
         return (xb + both[:, :3], vb + both[:, 3:], gks + jnp.sum(u_w * (length - rest)), gkd + jnp.sum(u_w * u_ld)), None
 
     def grad(th):
         ks, kd = th[0], th[1]
         (x, v), states = jax.lax.scan(lambda s, _: (step(s, ks, kd), s), (p.x, p.v), None, length=STEPS)
-        xb = 2.0 * (x - target) / x.size
+        xb = 2.0 * (x - (p.x + TARGET_SHIFT)) / x.size  # the cotangent of `loss`
         zero = jnp.zeros((), x.dtype)
         (_, _, gks, gkd), _ = jax.lax.scan(lambda c, s: back(c, s, ks, kd), (xb, jnp.zeros_like(v), zero, zero), states, reverse=True)
         return jnp.stack([gks, gkd])
@@ -197,8 +212,7 @@ def main(argv=None):
         theta = (jnp.asarray(KS), jnp.asarray(KD))
 
         def ours(ks, kd, adjoint=None, grid=False):
-            s = with_params(grid_system if grid else system, ks, kd)
-            return jp.simulate(s, p, t1=STEPS * DT, dt=DT, adjoint=adjoint).x[-1]
+            return final_positions(grid_system if grid else system, p, ks, kd, adjoint)
 
         fwd = {
             "jaxparticles simulate, Springs (pairs)": jax.jit(ours),
@@ -228,10 +242,9 @@ def main(argv=None):
             print()
             continue
 
-        target = p.x + 0.01
-        loss_ours = lambda th, adjoint=None, grid=False: jnp.mean((ours(th[0], th[1], adjoint, grid) - target) ** 2)
+        loss_ours = lambda th, adjoint=None, grid=False: loss(ours(th[0], th[1], adjoint, grid), p)
         hand = hand_rollout(p, springs, remat=True)
-        loss_hand = lambda th: jnp.mean((hand(th[0], th[1]) - target) ** 2)
+        loss_hand = lambda th: loss(hand(th[0], th[1]), p)
         th = jnp.stack(theta)
         every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
         sqrt_ckpt = diffrax.RecursiveCheckpointAdjoint()  # diffrax's default: ~sqrt(2n) checkpoints
@@ -248,7 +261,7 @@ def main(argv=None):
             ("jaxparticles grid, sqrt(2n) checkpoints", jax.grad(lambda th: loss_ours(th, sqrt_ckpt, grid=True)), "grid"),
             ("jaxparticles grid, checkpoint every step", jax.grad(lambda th: loss_ours(th, every_step, grid=True)), "grid"),
             ("JAX hand-written scan, checkpoint per step", jax.grad(loss_hand), "hand"),
-            (adjoint_name, hand_adjoint(p, springs, target), "hand"),
+            (adjoint_name, hand_adjoint(p, springs), "hand"),
         )
         for name, grad, _ in gradients:
             fns[name] = jax.jit(grad)
