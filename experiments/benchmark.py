@@ -126,27 +126,34 @@ def hand_rollout(p, springs, naive=False, remat=False):
     return run
 
 
-def hand_adjoint(p, springs):
+def hand_adjoint(p, springs, store="states"):
     """The gradient of the hand-written rollout's `loss` with respect to
     `(ks, kd)`, written out by hand: a forward `lax.scan` that stores every step's state, then a
     reverse `lax.scan` through the adjoint of each step, with the spring force's derivatives
     derived on paper (no `jax.grad`), adding into the particles with scalar segment sums like the
     hand-written forces: a user's own gradient in JAX, which jaxparticles' reverse pass (derived
-    from the declared energies) is measured against."""
+    from the declared energies) is measured against.
+
+    `store="separations"` also stores each step's per-spring separations and relative velocities
+    `(S, 3)` in the forward pass, so that the reverse pass reads them instead of gathering them
+    again from the stored state (`experiments/gradient_floor.py` times both)."""
+    if store not in ("states", "separations"):
+        raise ValueError(f"hand_adjoint: store must be 'states' or 'separations', got {store!r}")
     i, j = springs.pairs[:, 0], springs.pairs[:, 1]
     rest, n = springs.rest_length, p.n
     inv_m = (p.free / p.m)[:, None]
     step = hand_step(p, springs)
 
-    def back(carry, state, ks, kd):
+    def back(carry, stored, ks, kd):
         xb, vb, gks, gkd = carry
-        x, v = state
+        x, v = stored[0]
         ab = vb + DT * xb  # cotangent of the new velocity (it also moves x)
         c = DT * inv_m * ab  # cotangent of the force
         xb = xb.at[:, 2].add(-KG * (x[:, 2] < -0.9) * c[:, 2])  # the soft ground
         vb = ab - DRAG * c  # drag
         # Each spring adds fs = -(ks (|l| - r) + kd u.l_dot) u at i and -fs at j, l = x_i - x_j.
-        l, ld, w = x[i] - x[j], v[i] - v[j], c[j] - c[i]  # w: the cotangent of -fs
+        l, ld = stored[1] if store == "separations" else (x[i] - x[j], v[i] - v[j])
+        w = c[j] - c[i]  # the cotangent of -fs
         length = jnp.sqrt(jnp.sum(l * l, -1))
         inv = 1.0 / jnp.maximum(length, 1e-12)
         u = l * inv[:, None]
@@ -157,12 +164,17 @@ def hand_adjoint(p, springs):
         both = to_particles(jnp.concatenate([c_l, c_ld], 1), i, j, n)
         return (xb + both[:, :3], vb + both[:, 3:], gks + jnp.sum(u_w * (length - rest)), gkd + jnp.sum(u_w * u_ld)), None
 
+    def forward(state, ks, kd):
+        x, v = state
+        stored = (state, (x[i] - x[j], v[i] - v[j])) if store == "separations" else (state,)
+        return step(state, ks, kd), stored
+
     def grad(th):
         ks, kd = th[0], th[1]
-        (x, v), states = jax.lax.scan(lambda s, _: (step(s, ks, kd), s), (p.x, p.v), None, length=STEPS)
+        (x, v), stored = jax.lax.scan(lambda s, _: forward(s, ks, kd), (p.x, p.v), None, length=STEPS)
         xb = 2.0 * (x - (p.x + TARGET_SHIFT)) / x.size  # the cotangent of `loss`
         zero = jnp.zeros((), x.dtype)
-        (_, _, gks, gkd), _ = jax.lax.scan(lambda c, s: back(c, s, ks, kd), (xb, jnp.zeros_like(v), zero, zero), states, reverse=True)
+        (_, _, gks, gkd), _ = jax.lax.scan(lambda c, s: back(c, s, ks, kd), (xb, jnp.zeros_like(v), zero, zero), stored, reverse=True)
         return jnp.stack([gks, gkd])
 
     return grad
