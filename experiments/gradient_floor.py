@@ -73,8 +73,8 @@ def main(argv=None):
         if p.n <= 1024:
             # Small cloths stay well conditioned over 100 steps in float32 (see benchmark.py,
             # which checks the first against jax.grad): the two hand-written adjoints must agree.
-            g_states, g_separations = (np.asarray(rows[f"  hand-written adjoint, {what} stored{too}"][0](th))
-                                       for what, too in (("states", ""), ("separations", " too")))
+            g_states = np.asarray(rows["  hand-written adjoint, states stored"][0](th))
+            g_separations = np.asarray(rows["  hand-written adjoint, separations stored too"][0](th))
             assert np.allclose(g_separations, g_states, rtol=1e-4, atol=1e-6 * np.abs(g_states).max()), \
                 f"hand-written adjoints differ: {g_separations} != {g_states}"
         times = interleaved_best_times({name: (lambda f=f: f(th)) for name, (f, _) in rows.items()}, args.rounds)
