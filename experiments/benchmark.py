@@ -89,7 +89,7 @@ def hand_step(p, springs, naive=False):
     inv_m = (p.free / p.m)[:, None]
     g = jnp.array([0.0, 0.0, -9.81], jnp.float32)
 
-    def spring_force(x, v, ks, kd):
+    def spring_force(x, v, ks, kd, separations):
         if naive:
             def energy(x):
                 return 0.5 * jnp.sum(ks * (jp.safe_norm(x[i] - x[j]) - rest) ** 2)
@@ -99,15 +99,17 @@ def hand_step(p, springs, naive=False):
                 return 0.5 * jnp.sum(kd * jnp.sum((v[i] - v[j]) * l, -1) ** 2 / jnp.maximum(jnp.sum(l * l, -1), 1e-30))
 
             return -jax.grad(energy)(x) - jax.grad(dissipation)(v)
-        l, ld = x[i] - x[j], v[i] - v[j]
+        l, ld = (x[i] - x[j], v[i] - v[j]) if separations is None else separations
         length = jnp.sqrt(jnp.sum(l * l, -1))
         u = l / jnp.maximum(length, 1e-12)[:, None]
         fs = -(ks * (length - rest) + kd * jnp.sum(ld * u, -1))[:, None] * u
         return to_particles(fs, i, j, n)
 
-    def step(state, ks, kd):
+    def step(state, ks, kd, separations=None):
+        """One step from `state` `(x, v)`; `separations` `(x[i] - x[j], v[i] - v[j])`, when
+        given, are used instead of gathered again."""
         x, v = state
-        f = spring_force(x, v, ks, kd) + p.m[:, None] * g - DRAG * v
+        f = spring_force(x, v, ks, kd, separations) + p.m[:, None] * g - DRAG * v
         f = f.at[:, 2].add(KG * jnp.maximum(0.0, -0.9 - x[:, 2]))
         v = v + DT * f * inv_m
         return x + DT * v, v
@@ -165,9 +167,11 @@ def hand_adjoint(p, springs, store="states"):
         return (xb + both[:, :3], vb + both[:, 3:], gks + jnp.sum(u_w * (length - rest)), gkd + jnp.sum(u_w * u_ld)), None
 
     def forward(state, ks, kd):
+        if store == "states":
+            return step(state, ks, kd), (state,)
         x, v = state
-        stored = (state, (x[i] - x[j], v[i] - v[j])) if store == "separations" else (state,)
-        return step(state, ks, kd), stored
+        separations = (x[i] - x[j], v[i] - v[j])  # gathered once, for the step and the store
+        return step(state, ks, kd, separations), (state, separations)
 
     def grad(th):
         ks, kd = th[0], th[1]

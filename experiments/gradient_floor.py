@@ -61,14 +61,15 @@ def main(argv=None):
         vjp_forward = jax.jit(lambda th: jax.vjp(ours, th))
         _, pullback = vjp_forward(th)  # a pytree: the stored states are its leaves
         vjp_backward = jax.jit(lambda pullback: pullback(jnp.ones((), th.dtype)))
+        ours_fwd, hand_fwd = "jaxparticles forward (pairs)", "JAX hand-written forward"
         rows = {  # name: (call, the forward pass it is a ratio to)
-            "jaxparticles forward (pairs)": (jax.jit(lambda th: final_positions(system, p, th[0], th[1])), "jaxparticles forward (pairs)"),
-            "  gradient, checkpoint every step": (jax.jit(jax.grad(ours)), "jaxparticles forward (pairs)"),
-            "    its forward part (jax.vjp: states stored)": (vjp_forward, "jaxparticles forward (pairs)"),
-            "    its backward part (the pullback alone)": (lambda th: vjp_backward(pullback), "jaxparticles forward (pairs)"),
-            "JAX hand-written forward": (jax.jit(lambda th: hand(th[0], th[1])), "JAX hand-written forward"),
-            "  hand-written adjoint, states stored": (jax.jit(hand_adjoint(p, springs)), "JAX hand-written forward"),
-            "  hand-written adjoint, separations stored too": (jax.jit(hand_adjoint(p, springs, store="separations")), "JAX hand-written forward"),
+            ours_fwd: (jax.jit(lambda th: final_positions(system, p, th[0], th[1])), ours_fwd),
+            "  gradient, checkpoint every step": (jax.jit(jax.grad(ours)), ours_fwd),
+            "    its forward part (jax.vjp: states stored)": (vjp_forward, ours_fwd),
+            "    its backward part (the pullback alone)": (lambda th: vjp_backward(pullback), ours_fwd),
+            hand_fwd: (jax.jit(lambda th: hand(th[0], th[1])), hand_fwd),
+            "  hand-written adjoint, states stored": (jax.jit(hand_adjoint(p, springs)), hand_fwd),
+            "  hand-written adjoint, separations stored too": (jax.jit(hand_adjoint(p, springs, store="separations")), hand_fwd),
         }
         if p.n <= 1024:
             # Small cloths stay well conditioned over 100 steps in float32 (see benchmark.py,
