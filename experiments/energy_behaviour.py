@@ -12,7 +12,6 @@ relative to the largest kinetic energy, and saves a plot of energy error against
 import argparse
 import pathlib
 
-import diffrax
 import jax
 
 jax.config.update("jax_enable_x64", True)
@@ -22,15 +21,7 @@ import numpy as np  # noqa: E402
 
 import jaxparticles as jp  # noqa: E402
 from _plotting import save, subplots  # noqa: E402
-
-SOLVERS = [
-    ("diffrax.Euler", diffrax.Euler(), "explicit, order 1"),
-    ("diffrax.Heun", diffrax.Heun(), "explicit, order 2"),
-    ("diffrax.Tsit5", diffrax.Tsit5(), "explicit, order 5"),
-    ("jp.SymplecticEuler", jp.SymplecticEuler(), "symplectic, order 1"),
-    ("jp.VelocityVerlet", jp.VelocityVerlet(), "symplectic, order 2"),
-]
-
+from problems import ENERGY_SOLVERS, energy_chain  # noqa: E402
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -39,8 +30,7 @@ def main():
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).parent / "out")
     args = ap.parse_args()
 
-    p, system = jp.scenes.rope(n=4, length=0.9, mass=2.0, stiffness=60.0, damping=0.0)
-    p = jp.Particles(p.x, p.v.at[2].set(jnp.array([0.0, 1.5])), p.m, p.pinned)
+    p, system = energy_chain()
     ts = jnp.arange(args.steps + 1) * args.dt
     energy = jax.jit(jax.vmap(lambda x, v: system.energy(jp.Particles(x, v, p.m))))
     kinetic = jax.jit(jax.vmap(lambda v: jp.kinetic_energy(jp.Particles(p.x, v, p.m))))
@@ -48,7 +38,7 @@ def main():
     print(f"{args.steps} steps of dt = {args.dt} s (t = {args.steps * args.dt:g} s); errors relative to max kinetic energy")
     print(f"{'solver':<22}{'kind':<22}{'max |dE|':>11}{'drift':>11}{'final dE':>11}")
     curves = []
-    for name, solver, kind in SOLVERS:
+    for name, solver, kind in ENERGY_SOLVERS:
         traj = jp.simulate(system, p, t1=args.steps * args.dt, dt=args.dt, solver=solver, saveat=ts, throw=False)
         e = np.asarray(energy(traj.x, traj.v))
         scale = float(np.nanmax(np.asarray(kinetic(traj.v))))

@@ -7,7 +7,7 @@ a whole simulation.
 
 from . import _xla
 
-XLA_DEFAULTS = _xla.configure()  # XLA:CPU flags for speed; see jaxparticles/_xla.py
+_xla.apply()  # XLA:CPU flags for speed, before JAX starts; see jaxparticles.show_config()
 
 from ._colliders.base import (
     AbstractCollider as AbstractCollider,
@@ -17,13 +17,19 @@ from ._colliders.base import (
 )
 from ._colliders.shapes import Box as Box, Plane as Plane, SDF as SDF, Sphere as Sphere
 from ._batch import sharded_map as sharded_map
+from ._config import show_config as show_config
+from ._contact_model import (
+    AbstractContactModel as AbstractContactModel,
+    ExactImpacts as ExactImpacts,
+    HardContact as HardContact,
+    SoftContact as SoftContact,
+)
 from ._fit import FitResult as FitResult, fit as fit, trainable as trainable
 from ._observations import (
     Observations as Observations,
     squared_error as squared_error,
     trajectory_loss as trajectory_loss,
 )
-from ._progress import ProgressBar as ProgressBar
 from ._forces.base import (
     AbstractDirectForce as AbstractDirectForce,
     AbstractDissipation as AbstractDissipation,
@@ -38,20 +44,21 @@ from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential
 from ._forces.mouse import MouseSpring as MouseSpring
 from ._forces.gravity import Gravity as Gravity
-from ._forces.incidence import PairIncidence as PairIncidence
 from ._forces.grid_springs import GridSprings as GridSprings
 from ._forces.springs import Springs as Springs
 from ._neighbors import NeighborList as NeighborList, neighbor_list as neighbor_list
-from ._numerics import safe_norm as safe_norm
 from ._particles import Particles as Particles, kinetic_energy as kinetic_energy
-from ._simulate import simulate as simulate
-from ._simulate_exact import simulate_exact as simulate_exact
-from ._simulate_neighbors import simulate_rebuilding as simulate_rebuilding
+from ._simulate import (
+    simulate as simulate,
+    simulate_exact as simulate_exact,
+    simulate_rebuilding as simulate_rebuilding,
+)
 from ._solver.hard_contact import HardContactEuler as HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
-from ._system import System as System
-from . import scenes as scenes
+from ._system import System as System, VectorField as VectorField
 from ._trajectory import Trajectory as Trajectory
+from . import numerics as numerics
+from . import scenes as scenes
 
 __version__ = "0.1.0"

@@ -10,10 +10,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
+import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from ._progress import ProgressBar
+from ._validation import concrete
+
 
 
 def trainable(model, where: Callable) -> object:
@@ -39,7 +41,7 @@ class FitResult(eqx.Module):
 
 
 def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 100, *,
-        positive: bool = True, progress: bool | ProgressBar = False) -> FitResult:
+        positive: bool = True, progress=False) -> FitResult:
     r"""Minimise `loss_fn(model)` over the leaves `where(model)` with an optax optimiser.
 
     **Arguments:**
@@ -50,17 +52,23 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     - `optimizer`: any `optax.GradientTransformation`; default `optax.lbfgs()` (its line search
         gets the value function it needs).
     - `steps`: optimiser steps.
-    - `positive`: train `log` of the leaves (stiffness, damping, masses are positive; steps are
-        relative to their size). Default `True`.
-    - `progress`: `True` for a tqdm-style [`jaxparticles.ProgressBar`][] on stderr (steps done,
-        rate, time left, loss), or a `ProgressBar` of your own. Default `False`.
+    - `positive`: if `True` (default), every trained leaf is kept positive: the optimiser works
+        on `log` of each (stiffness, damping, masses are positive; steps are relative to their
+        size), so every trained value must be `> 0` to start with — a leaf with a value `<= 0`
+        is a `ValueError` naming it. `False` trains the values themselves.
+    - `progress`: `True` for a `tqdm.auto` progress bar (steps done, rate, time left, loss; it
+        renders in notebooks too), or a `tqdm` bar of your own. Default `False`.
 
     The loss may be NaN where a solve fails (see [`jaxparticles.trajectory_loss`][]): L-BFGS's
     line search then shortens the step. The `losses` are those of the accepted iterates.
     """
     optimizer = optax.lbfgs() if optimizer is None else optimizer
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise ValueError(f"fit: steps must be a positive integer, got {steps!r}")
     spec = trainable(model, where)
     params, static = eqx.partition(model, spec)
+    if positive:
+        _check_positive(params)
     to_model = (lambda th: eqx.combine(jtu.tree_map(jnp.exp, th), static)) if positive else (lambda th: eqx.combine(th, static))
     theta = jtu.tree_map(jnp.log, params) if positive else params
     objective = lambda th: loss_fn(to_model(th))
@@ -77,14 +85,15 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         return optax.apply_updates(th, updates), state, value
 
     losses, history = [], []
-    bar = progress if isinstance(progress, ProgressBar) else (ProgressBar(steps) if progress else None)
-    for i in range(steps):
+    bar = _progress_bar(progress, steps)
+    for _ in range(steps):
         history.append(eqx.filter(to_model(theta), spec))
         theta, state, value = step(theta, state)
         losses.append(value)
         if bar is not None:
-            bar.update(i + 1, float(value))
-    if bar is not None:
+            bar.set_postfix(loss=f"{float(value):.3e}", refresh=False)
+            bar.update(1)
+    if bar is not None and bar is not progress:
         bar.close()
     stacked = jtu.tree_map(lambda *a: jnp.stack(a), *history)
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
@@ -95,3 +104,30 @@ def _stores_value(state) -> bool:
         return optax.tree.get(state, "value") is not None
     except (KeyError, ValueError):
         return False
+
+
+def _leaf_name(path) -> str:
+    # `System` keeps its forces in `_forces`/`_colliders`, read through `forces`/`colliders`.
+    return jtu.keystr(path).replace("._forces", ".forces").replace("._colliders", ".colliders")
+
+
+def _check_positive(params) -> None:
+    """Every trained leaf must be > 0 to be trained in log space (concrete values only)."""
+    for path, leaf in jtu.tree_flatten_with_path(params)[0]:
+        value = concrete(leaf)
+        if value is None:
+            continue
+        if not np.all(np.isfinite(value)) or np.any(value <= 0):
+            raise ValueError(
+                f"fit: the trained leaf model{_leaf_name(path)} has a value <= 0 (minimum {float(np.min(value))}), "
+                "but positive=True trains log(value); start it above 0, or pass positive=False")
+
+
+def _progress_bar(progress, steps):
+    if progress is False or progress is None:
+        return None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        return tqdm(total=steps, desc="fit")
+    return progress  # a tqdm bar of the caller's

@@ -89,11 +89,20 @@ def neighbor_list(x, cutoff, *, skin=0.0, capacity=None, cell_capacity=None, low
     raw = concrete(x)
     if raw is None:
         raise ValueError("neighbor_list: x must be concrete (build the list outside jax.jit; update it inside)")
+    # Concrete positions, so the list is built now, also when called inside `jax.jit`.
+    with jax.ensure_compile_time_eval():
+        return _neighbor_list(x, raw, cutoff, skin, capacity, cell_capacity, lower, upper)
+
+
+def _neighbor_list(x, raw, cutoff, skin, capacity, cell_capacity, lower, upper):
     x = as_float(x, "neighbor_list: x")
     if x.ndim != 2 or not 1 <= x.shape[1] <= 3:
         raise ValueError(f"neighbor_list: x must have shape (N, d) with d in 1..3, got {x.shape}")
-    cutoff = float(as_float(cutoff, "neighbor_list: cutoff", sign="positive"))
-    skin = float(as_float(skin, "neighbor_list: skin", sign="nonnegative"))
+    for name, value, sign in (("cutoff", cutoff, "positive"), ("skin", skin, "nonnegative")):
+        as_float(value, f"neighbor_list: {name}", sign=sign)  # raises for bad concrete values
+        if concrete(value) is None or np.ndim(value) != 0:
+            raise ValueError(f"neighbor_list: {name} must be a concrete scalar (it fixes the cell grid), got {value!r}")
+    cutoff, skin = float(np.asarray(cutoff)), float(np.asarray(skin))
     xs = np.asarray(raw, float)
     size = cutoff + skin
     lo = xs.min(0) - size if lower is None else np.asarray(lower, float)

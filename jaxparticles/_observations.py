@@ -2,7 +2,6 @@
 
 from collections.abc import Callable, Sequence
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -127,7 +126,7 @@ def trajectory_loss(
         loss = squared_error(traj.x, x_obs, observed.mask)
         if v_obs is not None:
             loss = loss + w_v * squared_error(traj.v, v_obs, observed.mask)
-        ok = (traj.result == diffrax.RESULTS.successful) & jnp.isfinite(loss)
+        ok = traj.succeeded & jnp.isfinite(loss)
         return jnp.where(ok, loss, jnp.nan) / scale
 
     if not observed.batched:

@@ -1,32 +1,41 @@
-"""`simulate`: particles and a system in, a `Trajectory` out, through `diffrax.diffeqsolve`."""
+"""`simulate`: particles and a system in, a `Trajectory` out, through `diffrax.diffeqsolve`.
 
-import functools
+Every way of simulating goes through the one path here: validation (`_setup`), the system's
+prepared vector field (`System.prepare`), one of three solves — the whole interval at once, in
+chunks with neighbour lists rebuilt between them, or in segments between exact impacts — and the
+same failure checks (`jaxparticles._failure`).
+"""
+
 import math
+from typing import NamedTuple
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jax.tree_util as jtu
 import numpy as np
+import optimistix as optx
 
+from . import _failure
+from ._colliders.base import AbstractCollider
+from ._contact_model import AbstractContactModel, ExactImpacts, HardContact, SoftContact, tolerance_for
+from ._neighbors import NeighborList
 from ._particles import Particles
 from ._solver.base import AbstractPartitionedSolver
 from ._solver.hard_contact import HardContactEuler
 from ._solver.symplectic_euler import SymplecticEuler
-from ._system import System, is_velocity_dependent
+from ._system import System
 from ._trajectory import Trajectory
 from ._validation import as_float, concrete
 
 _ADAPTIVE_MAX_STEPS = 16**4
+# The adaptive budget of each segment between exact impacts: a reverse pass stores checkpoints
+# for the budget of every segment, so it is kept smaller than a whole solve's.
+_SEGMENT_MAX_STEPS = 4096
 # The default adjoint stores a checkpoint at every fixed step when they take at most this much
 # ((x, v) per step, per solve: per batch element under vmap); else diffrax's ~sqrt(2n).
 _EVERY_STEP_BYTES = 64 * 2**20
-# (Not BacksolveAdjoint: its own solver may be implicit, and would take jax.jvp of the
-# vector-field's vjp.)
-_REVERSE_ONLY_ADJOINTS = (diffrax.RecursiveCheckpointAdjoint,)
-# Solvers that only evaluate the vector field (a whitelist: implicit and any future
-# Jacobian-using solvers must see a vector field that supports jax.jvp).
-_EXPLICIT_SOLVERS = (AbstractPartitionedSolver, diffrax.AbstractERK, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.ReversibleHeun)
 
 
 def simulate(
@@ -42,6 +51,8 @@ def simulate(
     adjoint: diffrax.AbstractAdjoint | None = None,
     max_steps: int | None = None,
     throw: bool = True,
+    contact: AbstractContactModel | None = None,
+    rebuild_every: int | None = None,
 ) -> Trajectory:
     r"""Integrate $\dot x = v$, $\dot v = f(x, v, t)/m$ from `t0` to `t1` with diffrax.
 
@@ -59,36 +70,100 @@ def simulate(
         `diffrax.SemiImplicitEuler` is refused for systems with velocity-dependent forces: its
         velocity update cannot see the velocity and would silently drop drag and damping.
     - `saveat`: times to save at, `(T,)` in `[t0, t1]`, or a `diffrax.SaveAt` whose saved value
-        is the state. Default `None`: the final state only.
+        is the state (with `rebuild_every` or exact impacts: `SaveAt(ts=...)` or `SaveAt(t1=True)`).
+        Default `None`: the final state only.
     - `stepsize_controller`: default `diffrax.ConstantStepSize()`; e.g.
         `diffrax.PIDController(rtol=1e-6, atol=1e-8)` with an adaptive solver.
     - `adjoint`: how gradients are taken. Default: `diffrax.RecursiveCheckpointAdjoint` with a
         checkpoint at every step when the steps are fixed and those checkpoints (the state
         `(x, v)` times `max_steps`) take at most 64 MiB — the fastest reverse pass — else
-        diffrax's default (about `sqrt(2 n)` checkpoints for `n` steps, less memory, ~1.6x
-        slower). `RecursiveCheckpointAdjoint(checkpoints=k)` bounds memory to `k` states; with
-        fixed steps any `k` from `n` up is raised to `max_steps` (equinox's every-step fast
-        path). Use `diffrax.ForwardMode()` for `jax.jvp`/`jax.jacfwd`.
-    - `max_steps`: step budget. Default: enough for `(t1 - t0)/dt` fixed steps (when those are
-        concrete), otherwise 65536.
-    - `throw`: if `True` (default) a failed solve raises an error saying what happened and what
-        to change; if `False` the failure is returned as `Trajectory.result` (errors as values).
+        diffrax's default (about `sqrt(2 n)` checkpoints for `n` steps, less memory, slower).
+        `RecursiveCheckpointAdjoint(checkpoints=k)` bounds memory to `k` states; with fixed steps
+        any `k` from `n` up is raised to `max_steps` (equinox's every-step fast path). Use
+        `diffrax.ForwardMode()` for `jax.jvp`/`jax.jacfwd`.
+    - `max_steps`: the step budget of each diffrax solve (the whole interval, one segment
+        between impacts, or one chunk between rebuilds). Default: enough for `(t1 - t0)/dt`
+        fixed steps (when those are concrete), otherwise 65536 (4096 per segment between
+        exact impacts).
+    - `throw`: if `True` (default) a failure raises an error saying what happened and what to
+        change — also under `jax.jit`, `jax.vmap`, `jax.grad` and `jax.jacfwd`; if `False` it is
+        returned as `Trajectory.result` and `Trajectory.lost_pairs` (errors as values).
+    - `contact`: the contact model for every collider: [`jaxparticles.SoftContact`][]
+        (default; differentiable soft contact in the vector field), [`jaxparticles.HardContact`][]
+        (velocity resets on a symplectic-Euler step) or [`jaxparticles.ExactImpacts`][]
+        (event-located impacts).
+    - `rebuild_every`: bring every [`jaxparticles.NeighborList`][] in the system up to date
+        every this many fixed steps (rebuilt when a particle has moved more than `skin / 4`
+        since its last build). `(t1 - t0)/dt` must be a whole number of such chunks. Default
+        `None`: the lists stay as built. Either way, a list that overflowed or went stale (a
+        particle more than `skin / 2` from where it was built, at a saved state or a rebuild)
+        is a failure, never silently missed pairs.
 
     **Returns:** a [`jaxparticles.Trajectory`][] with `ts` `(T,)`, `x` and `v` `(T, N, d)`.
 
     Works under `jax.jit`, `jax.vmap` and `jax.grad` (with respect to the system's parameters,
     the masses and the initial state).
     """
+    s = _setup(system, particles, t0, t1, dt, solver, saveat, stepsize_controller, adjoint, max_steps, contact,
+               rebuild_every)
+    field = system.prepare(s.solver, s.adjoint, colliders=isinstance(s.contact, SoftContact))
+    solver = s.solver
+    if isinstance(s.contact, HardContact):
+        solver = HardContactEuler(tuple(c.specialize() for c in system.colliders), s.contact.distance_tol,
+                                  s.contact.velocity_tol)
+    y0 = (s.x0, particles.v)
+    args = (particles.m, particles.free)
+    if throw:
+        field, solver, y0, args = _failure.cotangents_checked((field, solver, y0, args))
+    if isinstance(s.contact, ExactImpacts):
+        out = _solve_impacts(s, field, solver, y0, args, system)
+    elif s.rebuild_every is not None:
+        out = _solve_chunks(s, field, solver, y0, args)
+    else:
+        out = _solve_whole(s, field, solver, y0, args, particles)
+    return _finish(out, s, throw)
+
+
+class _Setup(NamedTuple):
+    """What `simulate` was asked for, validated, with its defaults filled in."""
+
+    x0: jax.Array
+    t0: object
+    t1: object
+    dt: object
+    solver: diffrax.AbstractSolver
+    controller: diffrax.AbstractStepSizeController
+    adjoint: diffrax.AbstractAdjoint
+    max_steps: int
+    saveat: diffrax.SaveAt
+    ts: jax.Array | None  # the save times, for the segmented solves (None: t1 only)
+    n: float | None  # (t1 - t0)/dt for fixed steps with concrete times
+    contact: AbstractContactModel
+    rebuild_every: int | None
+    neighbors: bool  # whether the system holds neighbour lists
+
+
+def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, max_steps, contact, rebuild_every):
     if not isinstance(system, System):
         raise ValueError(f"simulate: system must be a jaxparticles.System, got {type(system).__name__}")
     if not isinstance(particles, Particles):
         raise ValueError(f"simulate: particles must be jaxparticles.Particles, got {type(particles).__name__}")
-    solver = SymplecticEuler() if solver is None else solver
-    if not isinstance(solver, diffrax.AbstractSolver):
+    if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
         raise ValueError(f"simulate: solver must be a diffrax.AbstractSolver, got {type(solver).__name__}")
-    controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
-    default_adjoint = adjoint is None
+    contact = _contact_model(contact, solver)
+    exact = isinstance(contact, ExactImpacts)
+    if isinstance(contact, HardContact):
+        solver = SymplecticEuler()  # (the hard step replaces it; kept for the checks below)
+    if solver is None:
+        solver = diffrax.Tsit5() if exact else SymplecticEuler()
+    if controller is None:
+        controller = diffrax.PIDController(rtol=1e-8, atol=1e-8) if exact else diffrax.ConstantStepSize()
+    if not isinstance(controller, diffrax.AbstractStepSizeController):
+        raise ValueError(f"simulate: stepsize_controller must be a diffrax.AbstractStepSizeController, got {type(controller).__name__}")
+    given_adjoint = adjoint is not None
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if not isinstance(adjoint, diffrax.AbstractAdjoint):
+        raise ValueError(f"simulate: adjoint must be a diffrax.AbstractAdjoint, got {type(adjoint).__name__}")
     if isinstance(adjoint, diffrax.BacksolveAdjoint) and isinstance(solver, AbstractPartitionedSolver) and "solver" not in adjoint.kwargs:
         raise ValueError(
             f"simulate: diffrax.BacksolveAdjoint solves the adjoint equation backwards with the forward "
@@ -106,74 +181,127 @@ def simulate(
         raise ValueError("simulate: dt is required with a fixed step size (the default controller)")
     t0_, t1_, dt_ = concrete(t0), concrete(t1), concrete(dt) if dt is not None else None
     for name, value in (("t0", t0_), ("t1", t1_), ("dt", dt_)):
-        if value is not None and not np.all(np.isfinite(value)):
-            raise ValueError(f"simulate: {name} must be finite, got {value}")
+        if value is not None and (np.ndim(value) != 0 or not np.isfinite(value)):
+            raise ValueError(f"simulate: {name} must be a finite scalar, got {value}")
     if t0_ is not None and t1_ is not None and not float(t1_) > float(t0_):
         raise ValueError(f"simulate: t1 must be greater than t0, got t0={float(t0_)}, t1={float(t1_)}")
     if dt_ is not None and not float(dt_) > 0:
         raise ValueError(f"simulate: dt must be > 0, got {float(dt_)}")
+    if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1):
+        raise ValueError(f"simulate: max_steps must be a positive integer, got {max_steps!r}")
 
     x0 = system.check(particles)
-    system = system._specialized()
-    if isinstance(solver, HardContactEuler):
-        # The lecture's hard model replaces the colliders' soft forces by velocity resets.
-        if solver.colliders is None:
-            solver = HardContactEuler(system.colliders, solver.distance_tol, solver.velocity_tol)
-        system = System(forces=system.forces)
-    if isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and isinstance(solver, _EXPLICIT_SOLVERS):
-        # These adjoints have no forward mode anyway, and these solvers never differentiate the
-        # vector field (implicit ones take its Jacobian with jax.jvp): pair forces may carry
-        # their faster, hand-organised reverse-mode rule (see System._for_reverse_mode).
-        system = system._for_reverse_mode()
-    y0 = (x0, particles.v)
-    args = (particles.m, particles.free)
-    if throw:
-        system, y0, args = _check_cotangents((system, y0, args))
-    terms = _terms(system, solver, particles)
-    saveat = _saveat(saveat, t0, t1, x0.dtype)
-    n = _fixed_step_count(fixed, t0, t1, dt)
+    neighbors = bool(_neighbor_lists(system))
+    n = _fixed_step_count(fixed, t0_, t1_, dt_)
+    if rebuild_every is not None:
+        _check_rebuild(rebuild_every, neighbors, fixed, n, exact, max_steps)
+        steps = rebuild_every
+    else:
+        steps = n
+    if exact:
+        if not any(isinstance(c, AbstractCollider) for c in system.colliders):
+            raise ValueError("simulate: contact=ExactImpacts() locates impacts on colliders, but the system has none")
+    _check_split_solver(solver, system, rebuild_every is not None or exact)
     if max_steps is None:
-        max_steps = _default_max_steps(n)
-    adjoint = _checkpointed_adjoint(adjoint, not default_adjoint, n, max_steps, 2 * x0.size * x0.dtype.itemsize)
-
-    sol = diffrax.diffeqsolve(
-        terms, solver, t0, t1, dt, y0, args=args,
-        saveat=saveat, stepsize_controller=controller, adjoint=adjoint, max_steps=max_steps, throw=False,
-    )
-    xs, vs = sol.ys
-    traj = Trajectory(ts=sol.ts, x=xs, v=vs, result=sol.result, num_steps=sol.stats["num_steps"])
-    if throw:
-        traj = _raise_on_failure(traj, max_steps)
-    return traj
+        adaptive = _SEGMENT_MAX_STEPS if exact else _ADAPTIVE_MAX_STEPS
+        max_steps = adaptive if steps is None else max(int(math.ceil(steps * (1 + 1e-6))) + 1, 1)
+    max_steps = int(max_steps)
+    adjoint = _checkpointed_adjoint(adjoint, given_adjoint, steps, max_steps, 2 * x0.size * x0.dtype.itemsize)
+    saveat, ts = _saveat(saveat, t0, t1, x0.dtype, segmented=exact or rebuild_every is not None)
+    return _Setup(x0, t0, t1, dt, solver, controller, adjoint, max_steps, saveat, ts, n, contact, rebuild_every, neighbors)
 
 
-def _terms(system, solver, particles):
+def _contact_model(contact, solver):
+    if isinstance(solver, HardContactEuler):
+        # `solver=HardContactEuler(...)` is the hard contact model chosen through the solver.
+        if contact is not None and not isinstance(contact, HardContact):
+            raise ValueError(f"simulate: solver=HardContactEuler() is the hard contact model, but contact={type(contact).__name__}() "
+                             "was also given; choose one: contact=jaxparticles.HardContact()")
+        if solver.colliders is not None:
+            raise ValueError("simulate: HardContactEuler(colliders=...) is for diffrax.diffeqsolve; simulate uses the "
+                             "system's colliders (contact=jaxparticles.HardContact())")
+        return HardContact(solver.distance_tol, solver.velocity_tol)
+    if contact is None:
+        return SoftContact()
+    if not isinstance(contact, AbstractContactModel):
+        raise ValueError(f"simulate: contact must be jaxparticles.SoftContact(), HardContact() or ExactImpacts(), "
+                         f"got {type(contact).__name__}")
+    if isinstance(contact, HardContact) and solver is not None:
+        raise ValueError(f"simulate: contact=HardContact() takes its own symplectic-Euler step; leave solver= out "
+                         f"(got {type(solver).__name__})")
+    return contact
+
+
+def _check_rebuild(every, neighbors, fixed, n, exact, max_steps):
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise ValueError(f"simulate: rebuild_every must be a positive integer number of steps, got {every!r}")
+    if not neighbors:
+        raise ValueError("simulate: rebuild_every= rebuilds neighbour lists, but the system holds none")
+    if exact:
+        raise ValueError("simulate: rebuild_every= is not supported with contact=ExactImpacts() (its segments end at "
+                         "impacts, not at rebuilds)")
+    if not fixed or n is None:
+        raise ValueError("simulate: rebuild_every= needs fixed steps (the default constant step size) and concrete "
+                         "t0, t1 and dt")
+    chunks = round(n / every)
+    if chunks < 1 or abs(chunks * every - n) > 1e-6 * max(n, 1.0):
+        raise ValueError(f"simulate: rebuild_every={every}: (t1 - t0)/dt = {n:g} steps is not a whole number of "
+                         f"chunks of {every} steps")
+    if max_steps is not None and max_steps < every:
+        raise ValueError(f"simulate: max_steps={max_steps} is less than the {every} steps of one chunk between rebuilds")
+
+
+def _check_split_solver(solver, system, segmented):
     structure = solver.term_structure
-    if isinstance(structure, (tuple, list)):
-        # A split solver: one term sees only the velocity, the other only the position.
-        if len(structure) != 2:
-            raise ValueError(f"simulate: solver {type(solver).__name__} expects {len(structure)} terms; a particle system has one (or a position/velocity pair)")
-        if system.velocity_dependent:
-            names = sorted({type(f).__name__ for f in system.forces + system.colliders if is_velocity_dependent(f)})
-            raise ValueError(
-                f"simulate: {type(solver).__name__} updates velocities from positions alone, so it "
-                f"would silently drop the velocity-dependent forces of this system ({', '.join(names)}: "
-                "drag, damping, friction). Use jaxparticles.SymplecticEuler() or "
-                "jaxparticles.VelocityVerlet() instead, which see the velocity."
-            )
+    if not isinstance(structure, (tuple, list)):
+        return
+    # A split solver: one term sees only the velocity, the other only the position.
+    if len(structure) != 2:
+        raise ValueError(f"simulate: solver {type(solver).__name__} expects {len(structure)} terms; a particle system has one (or a position/velocity pair)")
+    if segmented:
+        raise ValueError(f"simulate: {type(solver).__name__} (a split solver) is not supported with rebuild_every= or "
+                         "exact impacts; use jaxparticles.SymplecticEuler() or jaxparticles.VelocityVerlet()")
+    if system.velocity_dependent:
+        names = sorted({type(f).__name__ for f in system.forces + system.colliders if f.velocity_dependent})
+        raise ValueError(
+            f"simulate: {type(solver).__name__} updates velocities from positions alone, so it "
+            f"would silently drop the velocity-dependent forces of this system ({', '.join(names)}: "
+            "drag, damping, friction). Use jaxparticles.SymplecticEuler() or "
+            "jaxparticles.VelocityVerlet() instead, which see the velocity."
+        )
+
+
+def _terms(field, solver, particles):
+    if isinstance(solver.term_structure, (tuple, list)):
         zero_v = jnp.zeros_like(particles.v)
         return (
             diffrax.ODETerm(lambda t, v, args: v),
-            diffrax.ODETerm(lambda t, x, args: system.acceleration(t, x, zero_v, *args)),
+            diffrax.ODETerm(lambda t, x, args: field.acceleration(t, x, zero_v, *args)),
         )
-    return diffrax.ODETerm(system.vector_field)
+    return diffrax.ODETerm(field)
 
 
-def _saveat(saveat, t0, t1, dtype):
+def _saveat(saveat, t0, t1, dtype, segmented):
+    """The `diffrax.SaveAt` of a whole-interval solve, and the save times `(T,)` of a segmented
+    one (`None`: the end only)."""
     if saveat is None:
-        return diffrax.SaveAt(t1=True)
+        return diffrax.SaveAt(t1=True), None
     if isinstance(saveat, diffrax.SaveAt):
-        return saveat
+        if not segmented:
+            return saveat, None
+        sub = saveat.subs
+        if isinstance(sub, diffrax.SubSaveAt) and not (sub.t0 or sub.steps or saveat.dense) and sub.fn is diffrax.SaveAt(t1=True).subs.fn:
+            if sub.ts is None and sub.t1:
+                return diffrax.SaveAt(t1=True), None
+            if sub.ts is not None and not sub.t1:
+                saveat = sub.ts
+            else:
+                saveat = None
+        else:
+            saveat = None
+        if saveat is None:
+            raise ValueError("simulate: with rebuild_every= or exact impacts, saveat must be times (T,), "
+                             "diffrax.SaveAt(ts=...) or diffrax.SaveAt(t1=True)")
     raw, t0_, t1_ = concrete(saveat), concrete(t0), concrete(t1)
     # In the state's dtype: float32 save times in a float64 solve cost the gradient ~1e-4.
     ts = as_float(saveat, "simulate: saveat").astype(dtype)
@@ -187,29 +315,24 @@ def _saveat(saveat, t0, t1, dtype):
         if np.any(np.diff(a) < 0):
             raise ValueError("simulate: saveat times must be non-decreasing")
         ts = jnp.clip(ts, lo, hi)
-    return diffrax.SaveAt(ts=ts)
+    return diffrax.SaveAt(ts=ts), ts
 
 
 def _fixed_step_count(fixed, t0, t1, dt):
     """`(t1 - t0)/dt` (a float) for fixed steps with concrete times, else None."""
-    values = [concrete(a) for a in (t0, t1, dt)]
-    if fixed and all(v is not None for v in values):
-        return (float(values[1]) - float(values[0])) / float(values[2])
+    if fixed and all(v is not None for v in (t0, t1, dt)):
+        return (float(t1) - float(t0)) / float(dt)
     return None
-
-
-def _default_max_steps(n):
-    return _ADAPTIVE_MAX_STEPS if n is None else max(int(math.ceil(n * (1 + 1e-6))) + 1, 1)
 
 
 def _checkpointed_adjoint(adjoint, given, n, max_steps, state_bytes):
     """The adjoint to solve with. Fixed steps (`n` known) can take equinox's fast path for a
     checkpointed loop, which exists only for `checkpoints == max_steps` (with even one fewer,
-    its backward pass re-runs every step's forward and its checkpoint bookkeeping: measured 5.0x
-    a forward pass against 3.7x, 16k-particle cloth). So the default (`given` False) stores
-    every step when that takes at most `_EVERY_STEP_BYTES`, and a `RecursiveCheckpointAdjoint`
-    asked for at least `n` checkpoints gets exactly `max_steps` (a step or two more)."""
-    if n is None or not isinstance(max_steps, int) or not isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint):
+    its backward pass re-runs every step's forward and its checkpoint bookkeeping). So the
+    default (`given` False) stores every step when that takes at most `_EVERY_STEP_BYTES`, and a
+    `RecursiveCheckpointAdjoint` asked for at least `n` checkpoints gets exactly `max_steps`
+    (a step or two more)."""
+    if n is None or not isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint):
         return adjoint
     if given:
         every_step = adjoint.checkpoints is not None and math.ceil(n * (1 - 1e-6)) <= adjoint.checkpoints < max_steps
@@ -218,99 +341,218 @@ def _checkpointed_adjoint(adjoint, given, n, max_steps, state_bytes):
     return diffrax.RecursiveCheckpointAdjoint(checkpoints=max_steps) if every_step else adjoint
 
 
-_HINTS = {
-    "max_steps_reached": "the solver used its whole step budget (max_steps={max_steps}) before "
-    "reaching t1. Pass a larger max_steps=, a larger dt, or looser tolerances for an adaptive solver.",
-    "dt_min_reached": "the adaptive step size fell below the controller's dtmin: the system is too "
-    "stiff for this solver here. Use an implicit solver (diffrax.Kvaerno5()), a smaller stiffness, "
-    "or a lower dtmin.",
-    "nonlinear_max_steps_reached": "an implicit solver's root finder did not converge. Use a smaller "
-    "dt, or pass the solver a root_finder with looser rtol/atol (e.g. diffrax.VeryChord(rtol=1e-8, atol=1e-8)).",
-    "nonlinear_divergence": "an implicit solver's root finder diverged. Use a smaller dt, a Newton root finder "
-    "(root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
-    "adaptive stepsize_controller so that diverging steps are retried smaller.",
-}
-_NONFINITE = (
-    "the state became non-finite (NaN or inf) during the solve. The step is most likely too large "
-    "for the stiffest spring or contact: explicit solvers need roughly dt < 2*sqrt(m/k) (and "
-    "dt < m/k_d for damping). Reduce dt, or use an implicit solver such as diffrax.Kvaerno5() with "
-    "an adaptive stepsize_controller."
-)
+# -- the three solves -------------------------------------------------------------------------
 
 
-def _messages(max_steps):
-    """One message per diffrax result code, then one for a non-finite state."""
-    names = {int(item._value): name for name, item in diffrax.RESULTS._name_to_item.items()}
-    msgs = []
-    for i, text in enumerate(diffrax.RESULTS._index_to_message):
-        hint = _HINTS.get(names.get(i, ""))
-        body = hint.format(max_steps=max_steps) if hint else f"the solve failed: {text}"
-        msgs.append(f"jaxparticles.simulate: {body}")
-    return msgs + [f"jaxparticles.simulate: {_NONFINITE}"]
+class _Solved(NamedTuple):
+    ts: jax.Array
+    x: jax.Array
+    v: jax.Array
+    result: diffrax.RESULTS
+    num_steps: jax.Array
+    impacts: jax.Array | None = None
+    lost_pairs: jax.Array | None = None  # neighbour lists overflowed or went stale
+    too_many_impacts: jax.Array | None = None
 
 
-def _raise_on_failure(traj: Trajectory, max_steps) -> Trajectory:
-    finite_t = jnp.isfinite(traj.ts)[:, None, None]
-    nonfinite = jnp.any(finite_t & ~(jnp.isfinite(traj.x) & jnp.isfinite(traj.v)))
-    failed = traj.result != diffrax.RESULTS.successful
-    msgs = _messages(max_steps)
-    index = jnp.where(failed, traj.result._value, len(msgs) - 1)
-    x = _error_if_kept(traj.x, failed | nonfinite, index, tuple(msgs))
-    return eqx.tree_at(lambda t: t.x, traj, x)
+def _neighbor_lists(tree):
+    is_nl = lambda node: isinstance(node, NeighborList)
+    return [n for n in jtu.tree_leaves(tree, is_leaf=is_nl) if is_nl(n)]
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _error_if_kept(x, pred, index, msgs):
-    """`eqx.branched_error_if` that also survives `jax.jit(jax.grad(...))` and `jit(jacfwd)`.
-
-    Under a jitted derivative the forward value of `x` is often not needed, and XLA removes the
-    check with it: a failed solve would then return a silent, meaningless gradient. Here the
-    tangent reads the checked value, so the check always runs (in both AD modes)."""
-    return eqx.branched_error_if(x, pred, index, msgs)
-
-
-@_error_if_kept.defjvp
-def _error_if_kept_jvp(msgs, primals, tangents):
-    x, pred, index = primals
-    tx = tangents[0]
-    checked = eqx.branched_error_if(x, pred, index, msgs)
-    # A factor (1 + 0 * checked) is needed by both the tangent and its transpose, so neither
-    # mode can drop the check; 0 * c is not folded for floats (it is NaN for an infinite c).
-    keep = 1.0 + 0.0 * jax.lax.stop_gradient(checked.reshape(-1)[0])
-    return checked, tx * keep.astype(tx.dtype)
+def _stale(lists, xs):
+    """Whether any list overflowed, or any of the positions `xs` `(T, N, d)` lies more than
+    `skin / 2` from where its list was built (a pair could have been missed). A list that holds
+    every pair of its particles cannot miss one."""
+    bad = jnp.zeros((), bool)
+    for nl in lists:
+        n = nl.reference.shape[0]
+        moved = jax.vmap(nl.needs_rebuild)(xs) & jnp.all(jnp.isfinite(xs), axis=(1, 2))
+        bad = bad | nl.overflow | (jnp.any(moved) & (nl.count < n * (n - 1) // 2))
+    return bad
 
 
-_NONFINITE_GRADIENT = (
-    "jaxparticles.simulate: the reverse-mode gradient became non-finite (NaN or inf) inside the "
-    "solve, while the motion itself is finite. Most often the sensitivities grow exponentially "
-    "over the horizon (chaotic or unstable linearised dynamics, e.g. compressed springs' "
-    "transverse modes) and overflow: use a shorter time window, float64 "
-    "(jax.config.update('jax_enable_x64', True)), or forward mode for a few parameters "
-    "(adjoint=diffrax.ForwardMode() with jax.jacfwd)."
-)
+def _solve_whole(s, field, solver, y0, args, particles):
+    sol = diffrax.diffeqsolve(
+        _terms(field, solver, particles), solver, s.t0, s.t1, s.dt, y0, args=args, saveat=s.saveat,
+        stepsize_controller=s.controller, adjoint=s.adjoint, max_steps=s.max_steps, throw=False,
+    )
+    xs, vs = sol.ys
+    lists = _neighbor_lists(field)
+    lost = _stale(lists, xs) if lists else None
+    return _Solved(sol.ts, xs, vs, sol.result, sol.stats["num_steps"], lost_pairs=lost)
 
 
-def _check_cotangents(tree):
-    """The identity on `tree`, but in reverse mode the cotangent reaching each floating leaf is
-    checked to be finite (raising `_NONFINITE_GRADIENT`). Forward mode passes through unchanged."""
-    dynamic, static = eqx.partition(tree, eqx.is_inexact_array)
-    return eqx.combine(jax.tree.map(_cotangent_checked, dynamic), static)
+def _keep_saved(ts, start, first, saved, kept):
+    """Each save time takes the state of the last segment that started at or before it: a
+    segment's saves replace the kept ones at the times `>= start` (all of them for the first
+    segment)."""
+    valid = (ts >= start) | first
+    return jax.tree.map(lambda new, old: jnp.where(valid[:, None, None], new, old), saved, kept)
 
 
-@jax.custom_jvp
-def _cotangent_checked(x):
-    return x
+def _solve_chunks(s, field, solver, y0, args):
+    """`(t1 - t0)/dt` fixed steps in chunks of `rebuild_every`, each neighbour list brought up to
+    date before each chunk."""
+    every = s.rebuild_every
+    n_chunks = round(s.n / every)
+    dtype = y0[0].dtype
+    length = every * s.dt
+    ts = jnp.asarray([s.t1], dtype) if s.ts is None else s.ts
+    where = _neighbor_lists
+
+    def chunk(carry, k):
+        x, v, xs, vs, lists, lost, result, steps = carry
+        # Rebuilt at a quarter of the skin, so a chunk has the other quarter to move in.
+        lists = [nl.update(x, 0.25 * nl.skin) for nl in lists]
+        f = eqx.tree_at(where, field, lists)
+        start = s.t0 + k * length
+        # Every chunk integrates over the same concrete interval [0, every * dt] (exactly `every`
+        # steps; traced start times would round into an extra step now and then), with the
+        # vector field evaluated at the true time start + t.
+        term = diffrax.ODETerm(lambda t, y, args: f(t + start, y, args))
+        sol = diffrax.diffeqsolve(
+            term, solver, 0.0, length, s.dt, (x, v), args=args,
+            saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=jnp.clip(ts - start, 0.0, length)), diffrax.SubSaveAt(t1=True)]),
+            adjoint=s.adjoint, max_steps=s.max_steps, throw=False,
+        )
+        (saved_x, saved_v), (end_x, end_v) = sol.ys
+        xs, vs = _keep_saved(ts, start, k == 0, (saved_x, saved_v), (xs, vs))
+        # A particle further than skin/2 from where its list was built may have met one the
+        # list does not hold: the chunk was too long for the skin (never silently).
+        lost = lost | _stale(lists, jnp.concatenate([saved_x, end_x]))
+        result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, sol.result, result)
+        return (end_x[-1], end_v[-1], xs, vs, lists, lost, result, steps + sol.stats["num_steps"]), None
+
+    blank = jnp.zeros((ts.shape[0],) + y0[0].shape, dtype)
+    init = (*y0, blank, blank, where(field), jnp.zeros((), bool), diffrax.RESULTS.successful, jnp.zeros((), jnp.int32))
+    (_, _, xs, vs, _, lost, result, steps), _ = jax.lax.scan(chunk, init, jnp.arange(n_chunks))
+    return _Solved(ts, xs, vs, result, steps, lost_pairs=lost)
 
 
-@_cotangent_checked.defjvp
-def _cotangent_checked_jvp(primals, tangents):
-    # The tangent map is the identity, written as a linear solve whose *transpose* (what
-    # reverse mode runs) checks its input: the only place a cotangent can be inspected without
-    # a custom_vjp, which would break jax.jacfwd.
-    (x,), (t,) = primals, tangents
+def _solve_impacts(s, field, solver, y0, args, system):
+    """Segments between exact impacts: each solve stops at the first impact (a `diffrax.Event`
+    per particle and collider), the impacting velocities are reset, and the next segment starts."""
+    colliders = [c for c in system.colliders if isinstance(c, AbstractCollider)]
+    x0 = y0[0]
+    dtype = x0.dtype
+    root_finder = s.contact.root_finder
+    if root_finder is None:  # as tight as the dtype allows
+        tol = tolerance_for(dtype)
+        root_finder = optx.Newton(rtol=tol, atol=tol)
+    n = x0.shape[0]
+    pairs = [(i, c) for c in range(len(colliders)) for i in range(n)]
+    free = concrete(args[1])
+    if free is not None:
+        pairs = [(i, c) for i, c in pairs if free[i] > 0]  # pinned particles never impact
 
-    def transpose_solve(_, b):
-        return eqx.error_if(b, ~jnp.all(jnp.isfinite(b)), _NONFINITE_GRADIENT)
+    def cond(i, c):
+        return lambda t, y, args, **kw: colliders[c].signed_distance(y[0][i])
 
-    t = jax.lax.custom_linear_solve(lambda v: v, t, solve=lambda _, b: b, transpose_solve=transpose_solve)
-    return x, t
+    event = diffrax.Event(tuple(cond(i, c) for i, c in pairs), root_finder=root_finder,
+                          direction=tuple(False for _ in pairs))
+    ts = jnp.asarray([s.t1], dtype) if s.ts is None else s.ts
+    t_end = jnp.asarray(s.t1, dtype)
+    term = diffrax.ODETerm(field)
+
+    def segment(carry, k):
+        t, x, v, xs, vs, done, result, steps = carry
+        sol = diffrax.diffeqsolve(
+            term, solver, t, t_end, s.dt, (x, v), args=args,
+            saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, t, t_end)), diffrax.SubSaveAt(t1=True)]),
+            stepsize_controller=s.controller, adjoint=s.adjoint, event=event, max_steps=s.max_steps, throw=False,
+        )
+        (saved_x, saved_v), (end_x, end_v) = sol.ys
+        t_stop = sol.ts[1][-1]
+        xe, ve = end_x[-1], end_v[-1]
+        kept = _keep_saved(ts, t, k == 0, (saved_x, saved_v), (xs, vs))
+        xs, vs = jax.tree.map(lambda new, old: jnp.where(done, old, new), kept, (xs, vs))
+        # A state that became non-finite ends the solve (its events can no longer be trusted).
+        broken = ~done & ~(jnp.all(jnp.isfinite(xe)) & jnp.all(jnp.isfinite(ve)))
+        impact = (sol.result == diffrax.RESULTS.event_occurred) & ~done & ~broken
+        # Reset every pair whose event fired: v' = v_T - k_r v_N for the particle at its collider.
+        for (i, c), fired in zip(pairs, sol.event_mask):
+            col = colliders[c]
+            nrm = col.normal(xe[i])
+            vn = jnp.dot(nrm, ve[i])
+            hit = impact & fired & (vn < 0)
+            ve = ve.at[i].set(jnp.where(hit, ve[i] - (1.0 + col.contact.restitution) * vn * nrm, ve[i]))
+        failed = ~done & ~impact & (sol.result != diffrax.RESULTS.successful)
+        result = diffrax.RESULTS.where(failed, sol.result, result)
+        result = diffrax.RESULTS.where(broken & ~failed, diffrax.RESULTS.nonfinite, result)
+        steps = steps + jnp.where(done, 0, sol.stats["num_steps"])
+        new = (jnp.where(done, t, t_stop), xe, ve, xs, vs, done | ~impact, result, steps)
+        return new, jnp.where(impact, t_stop, jnp.inf)
+
+    blank = jnp.full((ts.shape[0],) + x0.shape, jnp.inf, dtype)
+    init = (jnp.asarray(s.t0, dtype), *y0, blank, blank, jnp.asarray(False), diffrax.RESULTS.successful,
+            jnp.zeros((), jnp.int32))
+    (_, _, _, xs, vs, done, result, steps), impacts = jax.lax.scan(segment, init, jnp.arange(s.contact.max_impacts))
+    too_many = ~done & (result == diffrax.RESULTS.successful)
+    # Too many impacts reads as an exhausted step budget; a failed segment keeps its own result.
+    result = diffrax.RESULTS.where(too_many, diffrax.RESULTS.max_steps_reached, result)
+    lists = _neighbor_lists(field)
+    lost = _stale(lists, xs) if lists else None
+    return _Solved(ts, xs, vs, result, steps, impacts=impacts, lost_pairs=lost, too_many_impacts=too_many)
+
+
+# -- one way to report failures -----------------------------------------------------------------
+
+
+def _finish(out: _Solved, s: _Setup, throw: bool) -> Trajectory:
+    finite_t = jnp.isfinite(out.ts)[:, None, None]
+    nonfinite = jnp.any(finite_t & ~(jnp.isfinite(out.x) & jnp.isfinite(out.v)))
+    if out.too_many_impacts is not None:
+        # A segment that did not reach t1 leaves its later saves unset (inf): not a state failure.
+        nonfinite = nonfinite & ~out.too_many_impacts
+    result = diffrax.RESULTS.where(nonfinite & (out.result == diffrax.RESULTS.successful), diffrax.RESULTS.nonfinite,
+                                   out.result)
+    lost = jnp.zeros((), bool) if out.lost_pairs is None else out.lost_pairs
+    traj = Trajectory(ts=out.ts, x=out.x, v=out.v, result=result, num_steps=out.num_steps, impacts=out.impacts,
+                      lost_pairs=lost)
+    if not throw:
+        return traj
+    conditions = []
+    if out.lost_pairs is not None:
+        conditions.append((out.lost_pairs, _failure.LOST_PAIRS))
+    if out.too_many_impacts is not None:
+        conditions.append((out.too_many_impacts, f"more than max_impacts={s.contact.max_impacts} impacts before t1; "
+                           "raise ExactImpacts(max_impacts=), or use SoftContact() or HardContact() for resting contact"))
+    conditions.append((nonfinite & (out.result == diffrax.RESULTS.successful), _failure.NONFINITE_STATE))
+    conditions += _failure.diffrax_conditions(out.result, s.max_steps)
+    x, v = _failure.checked((traj.x, traj.v), conditions)
+    return eqx.tree_at(lambda t: (t.x, t.v), traj, (x, v))
+
+
+# -- the contact model or the rebuilding chosen by name -----------------------------------------
+
+
+def simulate_exact(system: System, particles: Particles, t1, dt=None, *, max_impacts: int = 8, root_finder=None,
+                   **kwargs) -> Trajectory:
+    r"""`simulate(system, particles, t1, dt, contact=ExactImpacts(max_impacts, root_finder), ...)`:
+    exact, event-located point–collider impacts (see [`jaxparticles.ExactImpacts`][]). Takes
+    every other argument of [`jaxparticles.simulate`][]. `Trajectory.impacts` holds the impact
+    times `(max_impacts,)` (`inf` for the unused ones)."""
+    if "contact" in kwargs:
+        raise ValueError("simulate_exact: contact= is ExactImpacts(); use simulate(..., contact=) for another model")
+    return simulate(system, particles, t1, dt, contact=ExactImpacts(max_impacts, root_finder), **kwargs)
+
+
+def simulate_rebuilding(system: System, particles: Particles, t1, dt, *, chunk: int = 50, t0=0.0, saveat=None,
+                        **kwargs) -> Trajectory:
+    r"""`simulate(system, particles, t1, dt, rebuild_every=chunk, ...)`, saving by default at
+    the end of each chunk of `chunk` steps (`ts` the chunk ends): every
+    [`jaxparticles.NeighborList`][] in `system` is brought up to date before each chunk. Choose
+    `skin` so that a particle moves less than `skin / 4` within one chunk:
+    `chunk * dt * max speed < skin / 4`. Takes every other argument of
+    [`jaxparticles.simulate`][]."""
+    if "rebuild_every" in kwargs:
+        raise ValueError("simulate_rebuilding: rebuild_every= is chunk=")
+    if saveat is None:
+        n = _fixed_step_count(True, concrete(t0), concrete(t1), concrete(dt))
+        if n is None:
+            raise ValueError("simulate_rebuilding: t0, t1 and dt must be concrete")
+        chunks = max(round(n / chunk), 1)
+        saveat = float(t0) + (np.arange(chunks) + 1) * (chunk * float(dt))
+        saveat = np.minimum(saveat, float(t1))
+    return simulate(system, particles, t1, dt, t0=t0, saveat=saveat, rebuild_every=chunk, **kwargs)

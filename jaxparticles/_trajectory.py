@@ -1,6 +1,6 @@
 import diffrax
 import equinox as eqx
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 
 class Trajectory(eqx.Module):
@@ -11,12 +11,18 @@ class Trajectory(eqx.Module):
     - `ts`: save times (s), shape `(T,)`.
     - `x`: positions (m), shape `(T, N, d)`.
     - `v`: velocities (m/s), shape `(T, N, d)`.
-    - `result`: a `diffrax.RESULTS`: `successful`, or why the solve stopped (only seen with
-        `simulate(..., throw=False)`; otherwise a failure raises).
-    - `num_steps`: number of solver steps taken (accepted and rejected), a scalar; for
-        `simulate_exact`, the number of impacts.
-    - `impacts`: impact times `(K,)` from [`jaxparticles.simulate_exact`][] (`inf` where unused);
+    - `result`: a `diffrax.RESULTS`: `successful`, or why the solve failed (only seen with
+        `simulate(..., throw=False)`; otherwise a failure raises): diffrax's own codes, plus
+        `nonfinite` for a state that became NaN or inf and `max_steps_reached` for more impacts
+        than [`jaxparticles.ExactImpacts`][]'s `max_impacts`.
+    - `num_steps`: number of solver steps taken (accepted and rejected), a scalar, summed over
+        every segment of a solve.
+    - `impacts`: impact times `(K,)` with [`jaxparticles.ExactImpacts`][] (`inf` where unused);
         `None` otherwise.
+    - `lost_pairs`: a boolean scalar, true when a neighbour list overflowed or went stale, so
+        contact pairs may have been missed (with `throw=True` that raises).
+
+    `traj.succeeded` is true when neither happened.
 
     `traj.x[-1]` is the state at the last save time (`t1` by default).
     """
@@ -27,3 +33,10 @@ class Trajectory(eqx.Module):
     result: diffrax.RESULTS
     num_steps: Int[Array, ""]
     impacts: Float[Array, " K"] | None = None
+    lost_pairs: Bool[Array, ""] | None = None
+
+    @property
+    def succeeded(self) -> Bool[Array, ""]:
+        """Whether the solve succeeded: `result` is `successful` and no contact pair was lost."""
+        ok = self.result == diffrax.RESULTS.successful
+        return ok if self.lost_pairs is None else ok & ~self.lost_pairs

@@ -1,9 +1,12 @@
 """XLA:CPU settings jaxparticles needs to be fast, applied only where the user has not decided.
 
 On jaxlib 0.10, XLA:CPU's YNNPACK fusions make particle workloads (gathers, scalar scatters and
-elementwise spring math over 10^3-10^6 elements) about 2x slower (compare
-`JAXPARTICLES_XLA_DEFAULTS=0 python experiments/benchmark.py` with the default run). `import jaxparticles` therefore appends `--xla_cpu_experimental_ynn_fusion_type=`
-(turning them off) to `XLA_FLAGS`, unless
+elementwise spring math over 10^3-10^6 elements) slower (compare
+`JAXPARTICLES_XLA_DEFAULTS=0 python benchmarks/benchmark.py` with the default run). The flag
+changes how XLA:CPU fuses, not what it computes, and applies to the whole process: other JAX
+code in it runs without those fusions too (dense linear algebra on CPU may then be slower).
+`import jaxparticles` therefore appends `--xla_cpu_experimental_ynn_fusion_type=` (turning
+them off) to `XLA_FLAGS`, unless
 
 - `XLA_FLAGS` already sets `xla_cpu_experimental_ynn_fusion_type` (the user's value is kept),
 - `JAXPARTICLES_XLA_DEFAULTS=0` is set in the environment,
@@ -30,7 +33,7 @@ def _jaxlib_version():
 
 def configure() -> str:
     """Apply the defaults; returns what happened (`"set"`, `"user"`, `"opted out"`, `"old jaxlib"`,
-    `"too late"`), also stored in `jaxparticles.XLA_DEFAULTS`."""
+    `"too late"`), which [`jaxparticles.show_config`][] prints."""
     flags = os.environ.get("XLA_FLAGS", "")
     if NAME in flags:
         return "user"
@@ -53,3 +56,12 @@ def configure() -> str:
         return "too late"
     os.environ["XLA_FLAGS"] = (flags + " " + FLAG).strip()
     return "set"
+
+
+STATUS = "not configured"
+
+
+def apply() -> None:
+    """`configure()`, remembering what happened in `STATUS`."""
+    global STATUS
+    STATUS = configure()

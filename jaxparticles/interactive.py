@@ -116,8 +116,8 @@ class InteractiveSimulation:
         self.ax = self.figure.add_subplot()
         x = np.asarray(particles.x)
         self._pairs = viz.spring_pairs(system)[:max_lines]
-        lo, hi = viz._limits(x[None][..., list(self.axes_shown)], margin=0.5)
-        viz._draw_colliders(self.ax, self._view_system(), lo, hi)
+        lo, hi = viz.limits(x[None][..., list(self.axes_shown)], margin=0.5)
+        viz.draw_colliders(self.ax, self._view_system(), lo, hi)
         self.points, self.lines = viz.plot_frame(self.ax, x[:, list(self.axes_shown)], self._pairs)
         (self.pointer_line,) = self.ax.plot([], [], "r-", lw=1.5)
         self.ax.set_xlim(lo[0], hi[0])
@@ -231,10 +231,10 @@ class InteractiveSimulation:
         return len(recent) / sum(recent) if recent else 0.0
 
     def _draw(self):
-        from .viz import _set_frame_data
+        from . import viz  # (matplotlib is imported only with the window)
 
         x = np.asarray(self.particles.x)[:, list(self.axes_shown)]
-        _set_frame_data(self.points, self.lines, x, self._pairs)
+        viz.set_frame_data(self.points, self.lines, x, self._pairs)
         if self.grabbed is not None:
             a = np.asarray(self.mouse.anchor)[list(self.axes_shown)]
             self.pointer_line.set_data([x[self.grabbed, 0], a[0]], [x[self.grabbed, 1], a[1]])

@@ -56,8 +56,8 @@ def _positions(traj_or_x, frame):
     return x
 
 
-def _limits(x_all, margin=0.1):
-    """Axis limits around every position of the trajectory; a flat axis (a cloth in a plane)
+def limits(x_all, margin=0.1):
+    """Axis limits `(lo, hi)`, each `(d,)`, around every position of `x_all` `(..., d)`; a flat axis (a cloth in a plane)
     gets at least 30% of the largest extent, so 3-D views stay readable."""
     lo, hi = x_all.reshape(-1, x_all.shape[-1]).min(0), x_all.reshape(-1, x_all.shape[-1]).max(0)
     extent = max(float(np.max(hi - lo)), 1e-3)
@@ -74,7 +74,9 @@ def _new_axes(dim, ax):
     return fig, ax
 
 
-def _draw_colliders(ax, system, lo, hi):
+def draw_colliders(ax, system, lo, hi):
+    """Draw the colliders of `system` (planes, spheres, boxes, 2-D SDF contours) on `ax`, within
+    the view `lo`..`hi` `(d,)`."""
     dim = len(lo)
     for c in () if system is None else system.colliders:
         style = dict(color="0.5", alpha=0.5)
@@ -149,7 +151,9 @@ def _broken_line(x, pairs):
     return out.reshape(-1, x.shape[1])
 
 
-def _set_frame_data(points, lines, x, pairs):
+def set_frame_data(points, lines, x, pairs):
+    """Move the artists `(points, lines)` of [`jaxparticles.viz.plot_frame`][] to positions `x`
+    `(N, d)` (the springs `pairs` `(S, 2)` as lines): how animations and the live window redraw."""
     if x.shape[1] == 2:
         points.set_data(x[:, 0], x[:, 1])
         lines.set_data(*_broken_line(x, pairs).T)
@@ -169,8 +173,8 @@ def plot_trajectory(traj, system=None, frame: int = -1, *, ax=None, trail: bool 
     x = _positions(x_all, frame)
     x_all = x_all if x_all.ndim == 3 else x_all[None]
     fig, ax = _new_axes(x.shape[1], ax)
-    lo, hi = _limits(x_all)
-    _draw_colliders(ax, system, lo, hi)
+    lo, hi = limits(x_all)
+    draw_colliders(ax, system, lo, hi)
     plot_frame(ax, x, spring_pairs(system))
     if trail:
         upto = x_all[: (frame % len(x_all)) + 1]
@@ -281,14 +285,14 @@ def animate(traj, system=None, path: str | pathlib.Path | None = None, *, fps: i
     frames = list(range(0, len(x_all), stride))
     pairs = spring_pairs(system)
     fig, ax = _new_axes(x_all.shape[2], None)
-    lo, hi = _limits(x_all)
-    _draw_colliders(ax, system, lo, hi)
+    lo, hi = limits(x_all)
+    draw_colliders(ax, system, lo, hi)
     points, lines = plot_frame(ax, x_all[0], pairs)
     _set_limits(ax, lo, hi)
     ts = np.asarray(traj.ts) if hasattr(traj, "ts") else None
 
     def update(k):
-        _set_frame_data(points, lines, x_all[k], pairs)
+        set_frame_data(points, lines, x_all[k], pairs)
         if ts is not None:
             ax.set_title(f"t = {ts[k]:.3f} s")
         return points, lines

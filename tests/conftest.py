@@ -1,5 +1,11 @@
+import pathlib
+import sys
+
 import jax
 import pytest
+
+# The experiments' problem definitions (`experiments/problems.py`), shared with the tests.
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
 
 
 @pytest.fixture

@@ -67,7 +67,8 @@ def test_more_impacts_than_allowed_is_an_error():
     # errors as values: the trajectory stops at the last impact and says so
     traj = _run(jnp.array(1.0), jnp.array(0.7), jnp.array(G), t1=3.0, max_impacts=2, throw=False)
     assert traj.result == diffrax.RESULTS.max_steps_reached
-    assert int(traj.num_steps) == 2
+    assert int(jnp.sum(jnp.isfinite(traj.impacts))) == 2  # num_steps counts solver steps, over both segments
+    assert int(traj.num_steps) > 2
 
 
 def test_exact_model_needs_colliders():

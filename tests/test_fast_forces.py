@@ -21,6 +21,27 @@ def _without_tables(springs):
     return eqx.tree_at(lambda s: s.incidence, springs, None, is_leaf=lambda v: v is None)
 
 
+def _jit(transform):
+    """`transform` (jax.jacrev, jax.jacfwd) with the derivative jitted: one compilation instead
+    of op-by-op dispatch of every pair kernel's operations."""
+    return lambda *args, **kwargs: jax.jit(transform(*args, **kwargs))
+
+
+class _ReverseMode:
+    """A system's forces as `simulate` prepares them for a reverse-only adjoint and an explicit
+    solver: pair and grid forces with their hand-organised reverse rules."""
+
+    def __init__(self, system):
+        self.field = system.prepare(jp.SymplecticEuler(), diffrax.RecursiveCheckpointAdjoint())
+        assert self.field.reverse_mode
+
+    def force(self, p):
+        return self.field.force(p.x, p.v, p.m, jnp.zeros((), p.x.dtype))
+
+
+_reverse_mode = _ReverseMode
+
+
 def _energy_forces(system, p):
     """-dU/dx - dD/dv from the totals the forces declare, with one global jax.grad each."""
     potential = lambda x: sum(f.potential_energy(x, p.m, 0.0) for f in system.forces + system.colliders if isinstance(f, jp.AbstractPotential))
@@ -59,14 +80,14 @@ def test_pair_path_gradients_match_the_global_gradient_path(x64):
 
     theta = jnp.array([300.0, 0.7])
     np.testing.assert_allclose(jax.grad(fast)(theta), jax.grad(reference)(theta), rtol=1e-11)
-    np.testing.assert_allclose(jax.jacfwd(fast)(theta), jax.jacfwd(reference)(theta), rtol=1e-11)
+    np.testing.assert_allclose(_jit(jax.jacfwd)(fast)(theta), _jit(jax.jacfwd)(reference)(theta), rtol=1e-11)
     # and with respect to the state: the force Jacobians d f / d x and d f / d v (the damping
     # force depends on x through the spring direction)
     state_force = lambda x, v: system.force(jp.Particles(x, v, q.m, q.pinned))
     state_reference = lambda x, v: _energy_forces(system, jp.Particles(x, v, q.m, q.pinned))
     for argnum in (0, 1):
-        np.testing.assert_allclose(jax.jacfwd(state_force, argnum)(q.x, q.v), jax.jacfwd(state_reference, argnum)(q.x, q.v), rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(jax.jacrev(state_force, argnum)(q.x, q.v), jax.jacfwd(state_reference, argnum)(q.x, q.v), rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(_jit(jax.jacfwd)(state_force, argnum)(q.x, q.v), _jit(jax.jacfwd)(state_reference, argnum)(q.x, q.v), rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(_jit(jax.jacrev)(state_force, argnum)(q.x, q.v), _jit(jax.jacfwd)(state_reference, argnum)(q.x, q.v), rtol=1e-10, atol=1e-9)
 
 
 def test_pair_path_is_finite_for_coincident_particles_and_zero_length_springs():
@@ -92,22 +113,22 @@ def test_reverse_mode_pair_rule_equals_jax_derivatives_of_the_pair_path(x64):
     q = _state(p, jax.random.key(5))
     where = lambda s: (s.forces[1].stiffness, s.forces[1].damping)
     build = lambda theta: eqx.tree_at(where, system, tuple(theta))
-    reverse = lambda s: s._for_reverse_mode()
+    reverse = _reverse_mode
     theta = jnp.array([300.0, 0.7])
     plain = lambda theta: build(theta).force(q)
     fast = lambda theta: reverse(build(theta)).force(q)
     np.testing.assert_allclose(fast(theta), plain(theta), rtol=1e-14, atol=1e-14)
-    np.testing.assert_allclose(jax.jacrev(fast)(theta), jax.jacfwd(plain)(theta), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(_jit(jax.jacrev)(fast)(theta), _jit(jax.jacfwd)(plain)(theta), rtol=1e-11, atol=1e-12)
     loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
-    np.testing.assert_allclose(jax.jacrev(jax.grad(loss(fast)))(theta), jax.jacfwd(jax.jacfwd(loss(plain)))(theta), rtol=1e-10)
+    np.testing.assert_allclose(_jit(jax.jacrev)(jax.grad(loss(fast)))(theta), _jit(jax.jacfwd)(_jit(jax.jacfwd)(loss(plain)))(theta), rtol=1e-10)
     # In x and v, with the springs' incidence tables (one pass adds both cotangents back) and
     # without them (segment sums).
     no_tables = eqx.tree_at(lambda s: s.forces[1], system, _without_tables(system.forces[1]))
     for argnum in (0, 1):
         state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
-        expected = jax.jacfwd(state(system), argnum)(q.x, q.v)
+        expected = _jit(jax.jacfwd)(state(system), argnum)(q.x, q.v)
         for s in (system, no_tables):
-            np.testing.assert_allclose(jax.jacrev(state(reverse(s)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+            np.testing.assert_allclose(_jit(jax.jacrev)(state(reverse(s)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
 
 
 def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
@@ -127,14 +148,14 @@ def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
     def force(theta, tables=True, reverse=False):
         g = eqx.tree_at(where, springs, theta)
         system = jp.System([g if tables else _without_tables(g)])
-        return (system._for_reverse_mode() if reverse else system).force(q)
+        return (_reverse_mode(system) if reverse else system).force(q)
 
     reference = _energy_forces(jp.System([eqx.tree_at(where, springs, theta)]), q)
     np.testing.assert_allclose(force(theta), reference, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(force(theta, tables=False), reference, rtol=1e-12, atol=1e-12)
-    expected = jax.jacfwd(lambda th: force(th, tables=False))(theta)
-    reverse_rules = (jax.jacrev(lambda th: force(th, reverse=True))(theta), jax.jacrev(lambda th: force(th, tables=False, reverse=True))(theta))
-    for got in reverse_rules + (jax.jacrev(force)(theta),):
+    expected = _jit(jax.jacfwd)(lambda th: force(th, tables=False))(theta)
+    reverse_rules = (_jit(jax.jacrev)(lambda th: force(th, reverse=True))(theta), _jit(jax.jacrev)(lambda th: force(th, tables=False, reverse=True))(theta))
+    for got in reverse_rules + (_jit(jax.jacrev)(force)(theta),):
         for a, b in zip(got, expected):
             np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11)
 
@@ -151,7 +172,7 @@ def test_reverse_mode_pair_rule_through_simulate_matches_forward_mode_and_differ
 
     theta = jnp.array([50.0, 0.5])
     reverse = jax.grad(loss)(theta)
-    forward = jax.jacfwd(lambda th: loss(th, diffrax.ForwardMode()))(theta)
+    forward = _jit(jax.jacfwd)(lambda th: loss(th, diffrax.ForwardMode()))(theta)
     np.testing.assert_allclose(reverse, forward, rtol=1e-10)
     # a checkpoint at each of the 200 steps (simulate raises it to the step budget: the fast path)
     every_step = jax.grad(lambda th: loss(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=200)))(theta)
@@ -165,7 +186,7 @@ def test_reverse_mode_pair_rule_is_finite_for_coincident_particles():
     x = jnp.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]])
     v = jnp.array([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
     springs = jp.Springs(jnp.array([[0, 1], [1, 0], [1, 2]]), 10.0, 0.5, jnp.array([0.0, 0.5, 1.0]))
-    system = jp.System([springs])._for_reverse_mode()
+    system = _reverse_mode(jp.System([springs]))
     gx, gv = jax.grad(lambda x, v: jnp.sum(system.force(jp.Particles(x, v)) ** 2), argnums=(0, 1))(x, v)
     assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gv))
 
@@ -211,7 +232,7 @@ def test_grid_path_on_one_and_three_dimensional_grids_equals_minus_grad_and_the_
         as_pairs = jp.System([grid.to_springs() if f is grid else f for f in system.forces])
         np.testing.assert_allclose(system.force(q), as_pairs.force(q), rtol=1e-12, atol=1e-12)
         state = lambda s: lambda x: s.force(jp.Particles(x, q.v, q.m, q.pinned))
-        np.testing.assert_allclose(jax.jacrev(state(system._for_reverse_mode()))(q.x), jax.jacfwd(state(system))(q.x), rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(_jit(jax.jacrev)(state(_reverse_mode(system)))(q.x), _jit(jax.jacfwd)(state(system))(q.x), rtol=1e-10, atol=1e-9)
 
 
 def test_grid_scenes_have_the_same_springs_as_the_pair_scenes():
@@ -254,15 +275,15 @@ def test_reverse_mode_grid_rule_equals_jax_derivatives_of_the_grid_path(x64):
     build = lambda theta: jp.System([system.forces[0], jp.GridSprings(g.shape, g.offsets, theta[0], theta[1], g.rest_length), system.forces[2]])
     theta = jnp.array([300.0, 0.7])
     plain = lambda theta: build(theta).force(q)
-    fast = lambda theta: build(theta)._for_reverse_mode().force(q)
+    fast = lambda theta: _reverse_mode(build(theta)).force(q)
     np.testing.assert_allclose(fast(theta), plain(theta), rtol=1e-14, atol=1e-14)
-    np.testing.assert_allclose(jax.jacrev(fast)(theta), jax.jacfwd(plain)(theta), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(_jit(jax.jacrev)(fast)(theta), _jit(jax.jacfwd)(plain)(theta), rtol=1e-11, atol=1e-12)
     loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
-    np.testing.assert_allclose(jax.jit(jax.jacrev(jax.grad(loss(fast))))(theta), jax.jit(jax.jacfwd(jax.jacfwd(loss(plain))))(theta), rtol=1e-10)
+    np.testing.assert_allclose(jax.jit(_jit(jax.jacrev)(jax.grad(loss(fast))))(theta), jax.jit(_jit(jax.jacfwd)(_jit(jax.jacfwd)(loss(plain))))(theta), rtol=1e-10)
     for argnum in (0, 1):
         state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
-        expected = jax.jacfwd(state(system), argnum)(q.x, q.v)
-        np.testing.assert_allclose(jax.jacrev(state(system._for_reverse_mode()), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+        expected = _jit(jax.jacfwd)(state(system), argnum)(q.x, q.v)
+        np.testing.assert_allclose(_jit(jax.jacrev)(state(_reverse_mode(system)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
 
 
 def test_grid_path_is_finite_for_coincident_nodes():
@@ -273,7 +294,7 @@ def test_grid_path_is_finite_for_coincident_nodes():
     springs = jp.GridSprings((1, 3), [(0, 1), (0, 2)], 10.0, 0.5, [jnp.array([[0.5, 1.0]]), 0.0])
     system = jp.System([springs])
     assert np.all(np.isfinite(system.force(jp.Particles(x, v))))
-    for s in (system, system._for_reverse_mode()):
+    for s in (system, _reverse_mode(system)):
         g = jax.jit(jax.grad(lambda x: jnp.sum(s.force(jp.Particles(x, v)) ** 2)))(x)
         assert np.all(np.isfinite(g))
 
@@ -305,7 +326,7 @@ def test_incidence_gather_equals_the_scatter_it_replaces(x64):
     pairs = np.concatenate([rng.integers(0, 9, size=(40, 2)), [[3, 3], [0, 8], [0, 8]]])
     n = 12
     a = jnp.asarray(rng.normal(size=(pairs.shape[0], 3)))
-    incidence = jp.PairIncidence.build(pairs)
+    incidence = jp.numerics.PairIncidence.build(pairs)
     expected = jax.ops.segment_sum(a, pairs[:, 1], n) - jax.ops.segment_sum(a, pairs[:, 0], n)
     np.testing.assert_allclose(incidence.accumulate(a, n), expected, rtol=1e-14, atol=1e-14)
     # The same per-pair values given components-first, as a (d, S) array or as d rows (S,).
@@ -319,7 +340,7 @@ def test_incidence_gather_equals_the_scatter_it_replaces(x64):
     force = lambda s, x, v: jp.System([s]).force(jp.Particles(x, v, q.m))
     np.testing.assert_allclose(force(springs, q.x, q.v), force(scattered, q.x, q.v), rtol=1e-13, atol=1e-13)
     for argnums in (1, 2):
-        np.testing.assert_allclose(jax.jacrev(force, argnums)(springs, q.x, q.v), jax.jacfwd(force, argnums)(scattered, q.x, q.v), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(_jit(jax.jacrev)(force, argnums)(springs, q.x, q.v), _jit(jax.jacfwd)(force, argnums)(scattered, q.x, q.v), rtol=1e-12, atol=1e-12)
     # Pairs known only at run time (traced) have no tables and keep the scatter.
     seen = []
     jax.jit(lambda p: seen.append(jp.Springs(p, 1.0).incidence) or p)(pairs)

@@ -117,7 +117,7 @@ def test_jitted_gradient_of_a_long_fixed_step_rollout(x64):
 def test_an_overflowing_reverse_gradient_raises_instead_of_returning_nan():
     # A bounded motion whose sensitivities explode: the force sin(1e20 x) stays in [-1, 1] but
     # its derivative is 1e20, so the adjoint overflows float32 within a few steps. (A hanging
-    # cloth does the same over seconds: experiments/long_cloth_gradient.py.) The gradient must
+    # cloth does the same over seconds: experiments/long_rollout_gradients.py --scene cloth.) The gradient must
     # not come back as a silent NaN; with throw=False it is returned as a value.
 
     field = jp.ForceField(lambda x, t: jnp.sin(1e20 * x))

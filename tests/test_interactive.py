@@ -4,6 +4,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+import re  # noqa: E402
+
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -87,7 +89,13 @@ def test_keys_pause_reset_and_toggle_gravity(rope_window):
     np.testing.assert_allclose(sim.particles.x, sim.initial.x, atol=1e-6)
     _key(sim, "g")
     assert float(sim.gravity_on) == 1.0
-    assert "fps" in sim.text.get_text()
+    # the status line shows the frame rate over the frames before the last one drawn (frames
+    # per second of wall time), and the state
+    shown = re.fullmatch(r"\s*([0-9.]+) fps  (\d+) particles  (gravity on|gravity off|paused)", sim.text.get_text())
+    assert shown is not None, sim.text.get_text()
+    before = sim.frame_times[-31:-1]
+    np.testing.assert_allclose(float(shown.group(1)), len(before) / sum(before), atol=0.051)
+    assert int(shown.group(2)) == sim.initial.n
 
 
 @pytest.mark.parametrize("name", ["cloth", "cloud"])

@@ -145,15 +145,28 @@ def test_gradient_through_ten_thousand_steps_matches_finite_differences(x64):
     np.testing.assert_allclose(g, fd, rtol=1e-6)
 
 
-def test_progress_bar_reports_every_tenth_off_a_terminal():
+def test_fit_progress_bar_is_tqdm_and_counts_every_step():
+    # progress=True is a tqdm.auto bar; a bar of the caller's is advanced once per step and
+    # shows the latest loss.
+    import tqdm
+
+    p, true = _rope()
+    obs = jp.Observations(TS, jp.simulate(true, p, t1=1.0, dt=1e-3, saveat=TS).x)
+    loss = jp.trajectory_loss(obs, p, dt=1e-3)
     out = io.StringIO()
-    bar = jp.ProgressBar(50, file=out)
-    for i in range(1, 51):
-        bar.update(i, 1.0 / i)
-    bar.close()
-    lines = out.getvalue().splitlines()
-    assert len(lines) == 11  # the first step, then 10%, 20%, ..., 100%
-    assert lines[-1].startswith("fit 100%|" + "#" * 20 + "| 50/50") and "loss=2.000e-02" in lines[-1]
+    bar = tqdm.tqdm(total=2, file=out)
+    result = jp.fit(loss, _start(true), WHERE, optax.adam(1e-2), steps=2, progress=bar)
+    assert bar.n == 2
+    assert f"loss={float(result.losses[-1]):.3e}" in str(bar)
+
+
+def test_fit_refuses_a_non_positive_leaf_in_log_space():
+    p, true = _rope()
+    obs = jp.Observations(TS, jp.simulate(true, p, t1=1.0, dt=1e-3, saveat=TS).x)
+    loss = jp.trajectory_loss(obs, p, dt=1e-3)
+    start = eqx.tree_at(lambda s: s.forces[1].damping, _start(true), jnp.asarray(-0.5))
+    with pytest.raises(ValueError, match=r"model\.forces\[1\]\.damping.*<= 0"):
+        jp.fit(loss, start, WHERE, steps=1)
 
 
 def test_fit_shows_a_progress_bar(capsys):

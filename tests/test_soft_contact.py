@@ -202,12 +202,20 @@ def test_contact_models_in_float32():
 
 
 def test_containers_work_under_jit_of_the_whole_system():
-    # `inside` chooses the geometry: it must stay static when a system is a jit argument.
+    # `inside` chooses the geometry: it must stay static when a system is a jit argument. A
+    # ball dropped from 1.5 m above the container's floor (elastic contact, k = 1e4 N/m, m = 1
+    # kg) reaches it and is held: it sinks in by at most delta with k delta^2 / 2 = m g (h +
+    # delta), and the jitted run equals the eager one.
+    g, k, h = 9.81, 1e4, 1.5
+    delta = (m_g := g) / k * (1 + np.sqrt(1 + 2 * k * h / m_g))
     p = jp.Particles(jnp.array([[0.0, 0.0, 0.5]]))
+    ts = jnp.linspace(0.0, 1.0, 1001)
     for collider in (jp.Sphere(jnp.zeros(3), 1.0, inside=True), jp.Box(jnp.zeros(3), jnp.ones(3), inside=True)):
-        system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -9.81]))], colliders=[collider])
-        x = jax.jit(lambda s: jp.simulate(s, p, t1=1.0, dt=1e-3).x[-1])(system)
-        assert float(x[0, 2]) > -1.0  # held by the container's floor (depth mg/k below it)
+        system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -g]))], colliders=[collider])
+        z = jax.jit(lambda s: jp.simulate(s, p, t1=1.0, dt=1e-3, saveat=ts).x[:, 0, 2])(system)
+        assert float(jnp.min(z)) < -1.0  # it reached the floor ...
+        assert float(jnp.min(z)) > -1.0 - 1.05 * delta  # ... and was held by it
+        np.testing.assert_allclose(z, jp.simulate(system, p, t1=1.0, dt=1e-3, saveat=ts).x[:, 0, 2], atol=1e-5)
 
 
 def test_zero_contact_coefficients_left_out_keep_values_and_gradients(x64):

@@ -8,23 +8,17 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
+from problems import energy_chain
 
 
 def _energies(system, p, traj):
     return np.asarray(jax.vmap(lambda x, v: system.energy(jp.Particles(x, v, p.m)))(traj.x, traj.v))
 
 
-def _chain():
-    # An undamped nonlinear chain: 4 particles, rest-length springs, gravity, one pin.
-    p, system = jp.scenes.rope(n=4, length=0.9, mass=2.0, stiffness=60.0, damping=0.0)
-    p = jp.Particles(p.x, p.v.at[2].set(jnp.array([0.0, 1.5])), p.m, p.pinned)
-    return p, system
-
-
 @pytest.mark.parametrize("solver, order", [(jp.SymplecticEuler(), 1), (jp.VelocityVerlet(), 2)],
                          ids=["symplectic_euler", "velocity_verlet"])
 def test_symplectic_energy_is_bounded_without_drift(x64, solver, order):
-    p, system = _chain()
+    p, system = energy_chain()  # the chain of experiments/energy_behaviour.py
     n, dt = 10_000, 2e-3
     ts = jnp.arange(n + 1) * dt
     traj = jp.simulate(system, p, t1=n * dt, dt=dt, solver=solver, saveat=ts)

@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-_PROBE = "import os, jaxparticles as jp; print(jp.XLA_DEFAULTS, '|', os.environ.get('XLA_FLAGS', ''))"
+# (Read without starting a backend: a user's flag value is theirs, and this jaxlib may reject it.)
+_PROBE = "import os, jaxparticles as jp; print(jp._xla.STATUS, '|', os.environ.get('XLA_FLAGS', ''))"
 
 
 def _run(code, **env):
@@ -34,3 +35,9 @@ def test_flag_is_added_only_where_the_user_has_not_decided(env, status, flags):
 def test_importing_after_the_cpu_backend_started_warns_and_changes_nothing():
     out, err = _run("import jax.numpy as jnp; jnp.ones(2).block_until_ready(); " + _PROBE.replace("import os, ", "import os; import "))
     assert out.startswith("too late |") and "YNNPACK" in err
+
+
+def test_show_config_names_the_versions_and_the_flags():
+    out, _ = _run("import jaxparticles as jp; jp.show_config()")
+    for word in ("jaxparticles", "jax ", "diffrax", "backend", "float64", "XLA_FLAGS", "XLA defaults  set"):
+        assert word in out

@@ -44,13 +44,13 @@ class Contact(eqx.Module):
     friction_eps: Float[Array, ""]
     damping_width: Float[Array, ""]
     restitution: Float[Array, ""]
-    # Which of damping, friction, mu were concrete zeros when `simulate` set up the solve
-    # (`_with_known_zeros`): inside the solve's loop every leaf is traced, so this is how the
-    # dissipation can still leave those terms out. Empty for a Contact built by a user.
-    _known_zero: frozenset = eqx.field(static=True)
+    # Which of damping, friction, mu were concrete zeros when a solve was set up (`specialize`):
+    # inside the solve's loop every leaf is traced, so this is how the dissipation can still
+    # leave those terms out. Empty for a Contact built by a user.
+    known_zero: frozenset = eqx.field(static=True)
 
     def __init__(self, stiffness=1e4, damping=0.0, friction=0.0, mu=0.0, friction_eps=1e-2,
-                 damping_width=1e-3, restitution=1.0, *, owner="Contact"):
+                 damping_width=1e-3, restitution=1.0, *, owner="Contact", known_zero=()):
         values = dict(stiffness=stiffness, damping=damping, friction=friction, mu=mu,
                       friction_eps=friction_eps, damping_width=damping_width, restitution=restitution)
         for name, value in values.items():
@@ -61,15 +61,24 @@ class Contact(eqx.Module):
         kr = concrete(restitution)
         if kr is not None and float(kr) > 1.0:
             raise ValueError(f"{owner}.restitution: must lie in [0, 1], got {float(kr)}")
-        self._known_zero = frozenset()
+        known_zero = frozenset(known_zero)
+        for name in known_zero:
+            if name not in _ZERO_SKIPPABLE:
+                raise ValueError(f"{owner}.known_zero: {name!r} is not one of {_ZERO_SKIPPABLE}")
+            if (value := concrete(values[name])) is not None and np.any(value != 0):
+                raise ValueError(f"{owner}.known_zero: {name} is {float(value)}, not 0")
+        self.known_zero = known_zero
 
-    def _with_known_zeros(self) -> "Contact":
+    def specialize(self) -> "Contact":
         """The same contact, remembering which of `damping`, `friction`, `mu` are concrete zeros
-        now (a static field, so it survives the solve's tracing)."""
-        new = jax.tree.map(lambda a: a, self)  # a copy, whose static field can be set
-        zeros = frozenset(name for name in ("damping", "friction", "mu") if _is_concrete_zero(getattr(self, name)))
-        object.__setattr__(new, "_known_zero", self._known_zero | zeros)
-        return new
+        now (a static field, so it survives a solve's tracing and their terms cost nothing)."""
+        zeros = frozenset(name for name in _ZERO_SKIPPABLE if _is_concrete_zero(getattr(self, name)))
+        values = {name: getattr(self, name) for name in CONTACT_FIELDS}
+        return Contact(**values, known_zero=self.known_zero | zeros)
+
+
+CONTACT_FIELDS = ("stiffness", "damping", "friction", "mu", "friction_eps", "damping_width", "restitution")
+_ZERO_SKIPPABLE = ("damping", "friction", "mu")
 
 
 class AbstractCollider(AbstractPotential, AbstractDissipation):
@@ -96,8 +105,8 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
             raise ValueError(f"{type(self).__name__}: is {d}-dimensional but the particles have dimension {x.shape[-1]}")
         return x
 
-    def _specialized(self):
-        return eqx.tree_at(lambda c: c.contact, self, self.contact._with_known_zeros())
+    def specialize(self):
+        return eqx.tree_at(lambda c: c.contact, self, self.contact.specialize())
 
     def normal(self, x: Float[Array, " d"]) -> Float[Array, " d"]:
         """Unit outward normal at `x`: the normalised gradient of the signed distance."""
@@ -124,11 +133,11 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     def dissipation(self, x, v, m, t):
         del m, t
         c = self.contact
-        # A term whose coefficient was a concrete 0 when `simulate` set up the solve (not a
-        # parameter being traced, vmapped or differentiated; `Contact._with_known_zeros`) is
+        # A term whose coefficient was a concrete 0 when the solve was set up (not a parameter
+        # being traced, vmapped or differentiated; `Contact.specialize`) is
         # exactly 0 with all its derivatives in x and v: leave it out of the trace. A plain
         # ground (stiffness only) then costs no normals, projections or square roots per particle.
-        damped, linear, coulomb = (name not in c._known_zero for name in ("damping", "friction", "mu"))
+        damped, linear, coulomb = (name not in c.known_zero for name in _ZERO_SKIPPABLE)
         if not (damped or linear or coulomb):
             return jnp.zeros((), x.dtype)
         depth = self.depth(x)

@@ -6,7 +6,7 @@ from jaxtyping import Array, Float
 from .._forces.base import wrap_fn
 from .._numerics import safe_norm
 from .._validation import as_float, concrete
-from .base import AbstractCollider, Contact
+from .base import CONTACT_FIELDS, AbstractCollider, Contact
 
 
 def _point(value, name, dim=None, sign=None):
@@ -18,10 +18,11 @@ def _point(value, name, dim=None, sign=None):
 
 
 _CONTACT_DOC = """
-    Contact keywords (see [`jaxparticles.Contact`][]): `stiffness` (N/m, default 1e4),
-    `damping` (N·s/m, default 0), `friction` (the lecture's $k_f$, default 0), `mu` (Coulomb,
-    default 0), `friction_eps` (m/s, default 0.01), `damping_width` (m, default 1e-3),
-    `restitution` (hard model, default 1). Or pass a ready `contact=jp.Contact(...)`.
+    Contact keywords, the same on every collider (see [`jaxparticles.Contact`][]): `stiffness`
+    (N/m, default 1e4), `damping` (N·s/m, default 0), `friction` (the linear $k_f$ of Witkin's
+    notes, default 0), `mu` (Coulomb, default 0), `friction_eps` (m/s, default 0.01),
+    `damping_width` (m, default 1e-3), `restitution` (hard and exact models, default 1). Or pass
+    a ready `contact=jp.Contact(...)`.
 """
 
 
@@ -32,6 +33,10 @@ def _contact(owner, contact, kwargs):
         if not isinstance(contact, Contact):
             raise ValueError(f"{owner}.contact: expected a jaxparticles.Contact, got {type(contact).__name__}")
         return contact
+    unknown = sorted(set(kwargs) - set(CONTACT_FIELDS))
+    if unknown:
+        raise ValueError(f"{owner}: unknown contact keyword(s) {', '.join(unknown)}; the contact keywords are "
+                         f"{', '.join(CONTACT_FIELDS)}")
     return Contact(owner=owner, **kwargs)
 
 
@@ -39,23 +44,21 @@ class Plane(AbstractCollider):
     r"""The plane through `point` with normal `normal`; `d(x) = (x - p)\cdot n/|n|` (> 0 on the
     side the normal points to). A line in 2-D, a point with a direction in 1-D.
 
-    **Arguments:** `point` `(d,)` (m), `normal` `(d,)` (nonzero; normalised here), then contact
-    parameters, positionally as in `Plane(point, normal, stiffness, damping, friction)`.
+    **Arguments:** `point` `(d,)` (m), `normal` `(d,)` (nonzero; normalised here), then the
+    contact keywords.
     """ + _CONTACT_DOC
 
     point: Float[Array, " d"]
     normal_vector: Float[Array, " d"]
     contact: Contact
 
-    def __init__(self, point, normal, stiffness=1e4, damping=0.0, friction=0.0, *, contact=None, **kwargs):
+    def __init__(self, point, normal, *, contact=None, **kwargs):
         self.point = _point(point, "Plane.point")
         n = _point(normal, "Plane.normal", self.point.shape[0])
         raw = concrete(normal)
         if raw is not None and not np.sum(raw.astype(float) ** 2) > 0:
             raise ValueError("Plane.normal: must be nonzero")
         self.normal_vector = n / safe_norm(n)
-        if contact is None:
-            kwargs = dict(stiffness=stiffness, damping=damping, friction=friction, **kwargs)
         self.contact = _contact("Plane", contact, kwargs)
 
     def dim(self):

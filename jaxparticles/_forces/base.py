@@ -2,7 +2,9 @@
 
 A force never computes `-∂U/∂x` itself. It declares scalar functions and the
 [`jaxparticles.System`][] derives every force from them with `jax.grad`, in one place
-(`jaxparticles._system`), so the way the gradient is organised can change there alone.
+(`jaxparticles._system`), so the way the gradient is organised can change there alone: a force
+may name a faster way to organise its own gradient (`derived_force`, the pair and grid kernels
+of `jaxparticles._kernels`), never a hand-derived formula.
 """
 
 import abc
@@ -11,6 +13,8 @@ from collections.abc import Callable
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, Scalar
+
+from .. import _kernels
 
 
 class AbstractForce(eqx.Module):
@@ -26,11 +30,25 @@ class AbstractForce(eqx.Module):
         returns `x` wrapped in an `eqx.error_if` that fails at run time. Returns `x` otherwise.
         """
 
-    def _specialized(self) -> "AbstractForce":
+    def specialize(self) -> "AbstractForce":
         """The same force, with what is known now about its values (e.g. a coefficient that is a
-        concrete 0) kept in static fields, for `simulate` to call before its solve traces every
-        leaf. Must not change any value or derivative. Default: `self`."""
+        concrete 0) kept in static fields, for a solve to call before it traces every leaf. Never
+        changes a value or a derivative. Default: `self`."""
         return self
+
+    @property
+    def velocity_dependent(self) -> bool:
+        """Whether the force may depend on velocity (a dissipation, a direct force). A solver
+        that updates velocities without seeing them (`diffrax.SemiImplicitEuler`) would drop it."""
+        return False
+
+    def derived_force(self, x: Float[Array, "N d"], v: Float[Array, "N d"], t: Scalar, *,
+                      reverse_mode: bool = False) -> Float[Array, "N d"] | None:
+        """This force's `-∂U/∂x - ∂D/∂v` `(N, d)`, organised by a kernel of its own, or `None`
+        (the default) for [`jaxparticles.System`][] to derive it with the other forces from
+        their summed energies. `reverse_mode`: the kernel may carry a reverse-only rule."""
+        del x, v, t, reverse_mode
+        return None
 
 
 class AbstractPotential(AbstractForce):
@@ -45,6 +63,10 @@ class AbstractDissipation(AbstractForce):
     r"""A velocity-dependent force $f = -\partial D / \partial v$ from a Rayleigh dissipation
     function $D(x, v, t) \ge 0$ (W/2: the power dissipated is $2D$ when `D` is quadratic in `v`)."""
 
+    @property
+    def velocity_dependent(self) -> bool:
+        return True
+
     @abc.abstractmethod
     def dissipation(
         self, x: Float[Array, "N d"], v: Float[Array, "N d"], m: Float[Array, " N"], t: Scalar
@@ -54,6 +76,10 @@ class AbstractDissipation(AbstractForce):
 
 class AbstractDirectForce(AbstractForce):
     """A force given directly, for what is neither conservative nor dissipative (wind fields)."""
+
+    @property
+    def velocity_dependent(self) -> bool:
+        return True
 
     @abc.abstractmethod
     def direct_force(
@@ -72,9 +98,10 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     gradient of each pair's term with respect to its own separation, $g_s = \partial e_s/\partial l_s$,
     then one scalar scatter per component ($f_i \mathrel{-}= g_s$, $f_j \mathrel{+}= g_s$) —
     equal to $-\partial U/\partial x$, without the row scatter `jax.grad` of `x[pairs]` makes.
-    A subclass that also has an `incidence` field (a [`jaxparticles.PairIncidence`][] of its
-    pairs, as [`jaxparticles.Springs`][] builds) has its per-pair gradients gathered per particle
-    instead of scattered, and computed components-first: `pair_energy` and `pair_dissipation`
+    A subclass whose `pair_incidence()` returns tables (a
+    [`jaxparticles.numerics.PairIncidence`][] of its pairs, as [`jaxparticles.Springs`][] builds)
+    has its per-pair gradients gathered per particle instead of scattered, and computed
+    components-first: `pair_energy` and `pair_dissipation`
     are then evaluated one pair at a time under `jax.vmap` (with `l` of shape `(1, d)`), which
     takes every array field whose leading axis has length `S` as one value per pair and all
     others as shared. Such a subclass must keep per-pair parameters in that form (scalars or
@@ -94,7 +121,16 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
         return jnp.zeros(l.shape[:1], l.dtype)
 
     def separations(self, x: Float[Array, "N d"]) -> Float[Array, "S d"]:
+        """`x[i] - x[j]` `(S, d)` for every pair `(i, j)`."""
         return x[self.pairs[:, 0]] - x[self.pairs[:, 1]]
+
+    def pair_incidence(self):
+        """Each particle's pairs as gather tables (a [`jaxparticles.numerics.PairIncidence`][]),
+        or `None` (the default: forces are added with segment sums)."""
+        return None
+
+    def derived_force(self, x, v, t, *, reverse_mode=False):
+        return _kernels.pair_force(self, x, v, t, reverse_mode=reverse_mode)
 
     def potential_energy(self, x, m, t):
         del m
@@ -103,21 +139,6 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     def dissipation(self, x, v, m, t):
         del m
         return jnp.sum(self.pair_dissipation(self.separations(x), self.separations(v), t))
-
-
-def grid_region(shape, offset):
-    """Slices `(a, b)` of a grid of `shape` such that `grid[a]` holds every node whose neighbour
-    at `offset` exists and `grid[b]` those neighbours, in the same order."""
-    a, b = [], []
-    for n, o in zip(shape, offset):
-        a.append(slice(0, n - o) if o >= 0 else slice(-o, n))
-        b.append(slice(o, n) if o >= 0 else slice(0, n + o))
-    return tuple(a), tuple(b)
-
-
-def grid_region_shape(shape, offset) -> tuple[int, ...]:
-    """Shape of the region of nodes of a grid of `shape` whose neighbour at `offset` exists."""
-    return tuple(n - abs(o) for n, o in zip(shape, offset))
 
 
 class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
@@ -148,15 +169,14 @@ class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
 
     def to_grid(self, x: Float[Array, "N d"]) -> Float[Array, "d *shape"]:
         """`(N, d)` particle values as a grid of components `(d, *shape)`."""
-        return x.T.reshape(x.shape[-1], *self.shape)
+        return _kernels.to_grid(self.shape, x)
 
     def separations(self, X: Float[Array, "d *shape"]) -> list[Float[Array, "d *region"]]:
         """`X[q] - X[q + o]` over each offset family's region, one array per offset."""
-        out = []
-        for off in self.offsets:
-            a, b = grid_region(self.shape, off)
-            out.append(X[(slice(None),) + a] - X[(slice(None),) + b])
-        return out
+        return _kernels.grid_separations(self.shape, self.offsets, X)
+
+    def derived_force(self, x, v, t, *, reverse_mode=False):
+        return _kernels.grid_force(self, x, v, t, reverse_mode=reverse_mode)
 
     def potential_energy(self, x, m, t):
         del m

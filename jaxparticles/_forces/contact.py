@@ -1,12 +1,14 @@
 """Particle–particle contact: soft spheres over a neighbour list."""
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .._neighbors import NeighborList
-from .._numerics import safe_norm, safe_unit
+from .._numerics import safe_norm
 from .._validation import as_float, concrete
 from .base import AbstractPairInteraction
+from .spring_law import spring_dissipation
 
 
 class SoftSpheres(AbstractPairInteraction):
@@ -44,9 +46,10 @@ class SoftSpheres(AbstractPairInteraction):
         for name in ("radius", "stiffness", "damping"):
             if getattr(self, name).shape != ():
                 raise ValueError(f"SoftSpheres.{name}: expected a scalar, got shape {getattr(self, name).shape}")
-        if float(2 * self.radius) > neighbors.cutoff + neighbors.skin + 1e-12 and concrete(radius) is not None:
+        raw = concrete(radius)  # a traced radius (built inside jit) is checked by `check` at run time
+        if raw is not None and 2 * float(raw) > neighbors.cutoff + neighbors.skin + 1e-12:
             raise ValueError(f"SoftSpheres.radius: the neighbour list's cutoff {neighbors.cutoff} is shorter than the "
-                             f"contact distance 2 * radius = {2 * float(self.radius)}; build it with cutoff >= 2 * radius")
+                             f"contact distance 2 * radius = {2 * float(raw)}; build it with cutoff >= 2 * radius")
         self.neighbors = neighbors
 
     @property
@@ -57,6 +60,10 @@ class SoftSpheres(AbstractPairInteraction):
         if x.shape != self.neighbors.reference.shape:
             raise ValueError(f"SoftSpheres.neighbors: built for positions of shape {self.neighbors.reference.shape}, "
                              f"got {x.shape}")
+        if concrete(self.radius) is None:
+            reach = self.neighbors.cutoff + self.neighbors.skin + 1e-12
+            x = eqx.error_if(x, 2 * self.radius > reach, f"SoftSpheres.radius: 2 * radius exceeds the neighbour "
+                             f"list's cutoff {self.neighbors.cutoff}; build it with cutoff >= 2 * radius")
         return x
 
     def pair_energy(self, l, t):
@@ -67,5 +74,5 @@ class SoftSpheres(AbstractPairInteraction):
     def pair_dissipation(self, l, l_dot, t):
         del t
         touching = (safe_norm(l) < 2 * self.radius) & self.neighbors.mask
-        return jnp.where(touching, 0.5 * self.damping * jnp.sum(l_dot * safe_unit(l), axis=-1) ** 2, 0.0)
+        return jnp.where(touching, spring_dissipation(self.damping, l, l_dot), 0.0)
 

@@ -26,6 +26,10 @@ class ForceField(AbstractDirectForce):
         self.fn = wrap_fn(fn, "ForceField.fn")
         self.per_particle = bool(per_particle)
 
+    @property
+    def velocity_dependent(self) -> bool:
+        return False  # fn(x, t)
+
     def check(self, x):
         return x
 

@@ -5,9 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from .._numerics import safe_norm, safe_unit
+from .._grid import grid_region, grid_region_shape
+from .._numerics import safe_norm
 from .._validation import as_float
-from .base import AbstractGridInteraction, grid_region, grid_region_shape
+from .base import AbstractGridInteraction
+from .spring_law import spring_dissipation, spring_energy
 
 
 class GridSprings(AbstractGridInteraction):
@@ -120,8 +122,8 @@ class GridSprings(AbstractGridInteraction):
 
     def pair_energy(self, k, l, t):
         del t
-        return 0.5 * self.stiffness[k] * (safe_norm(l, axis=0) - self.rest_length[k]) ** 2
+        return spring_energy(self.stiffness[k], l, self.rest_length[k], axis=0)
 
     def pair_dissipation(self, k, l, l_dot, t):
         del t
-        return 0.5 * self.damping[k] * jnp.sum(l_dot * safe_unit(l, axis=0), axis=0) ** 2
+        return spring_dissipation(self.damping[k], l, l_dot, axis=0)

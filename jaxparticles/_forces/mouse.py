@@ -1,9 +1,9 @@
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .._numerics import safe_unit
 from .._validation import as_float, as_index, check_index_range
 from .base import AbstractDissipation, AbstractPotential
+from .spring_law import spring_dissipation, spring_energy
 
 
 class MouseSpring(AbstractPotential, AbstractDissipation):
@@ -72,10 +72,9 @@ class MouseSpring(AbstractPotential, AbstractDissipation):
 
     def potential_energy(self, x, m, t):
         del m, t
-        l = x[self.index] - self.anchor
-        return self.active * 0.5 * self.stiffness * jnp.sum(l * l)
+        return self.active * spring_energy(self.stiffness, x[self.index] - self.anchor, 0.0)
 
     def dissipation(self, x, v, m, t):
         del m, t
-        u = safe_unit(x[self.index] - self.anchor)
-        return self.active * 0.5 * self.damping * jnp.sum(v[self.index] * u) ** 2
+        # The anchor is still: the spring's relative velocity is the particle's own.
+        return self.active * spring_dissipation(self.damping, x[self.index] - self.anchor, v[self.index])

@@ -1,10 +1,10 @@
-import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .._numerics import safe_norm, safe_unit
+from .._numerics import safe_norm
 from .._validation import as_float, as_index, check_index_range, check_scalar_or
 from .base import AbstractPairInteraction
 from .incidence import PairIncidence
+from .spring_law import spring_dissipation, spring_energy
 
 
 class Springs(AbstractPairInteraction):
@@ -27,8 +27,8 @@ class Springs(AbstractPairInteraction):
     - `rest_length`: $r$ (m), `>= 0`, scalar or `(S,)`. Default 0 (a zero-length spring).
 
     From concrete `pairs` the springs also build their `incidence` (each particle's springs, a
-    [`jaxparticles.PairIncidence`][]), so forces are gathered per particle instead of scattered
-    (~1.5x faster on CPU). Build a new `Springs` to change the pairs: replacing `pairs` in place
+    [`jaxparticles.numerics.PairIncidence`][]), so forces are gathered per particle instead of
+    scattered (faster on CPU). Build a new `Springs` to change the pairs: replacing `pairs` in place
     (`eqx.tree_at`) leaves stale tables, which `check` (run by `simulate` and `System.force`)
     reports as a `ValueError`.
     """
@@ -64,10 +64,13 @@ class Springs(AbstractPairInteraction):
             raise ValueError(f"Springs.incidence: {why}; build a new Springs(pairs, ...) to change the pairs")
         return check_index_range(self.pairs, x.shape[0], "Springs.pairs", x)
 
+    def pair_incidence(self):
+        return self.incidence
+
     def pair_energy(self, l, t):
         del t
-        return 0.5 * self.stiffness * (safe_norm(l) - self.rest_length) ** 2
+        return spring_energy(self.stiffness, l, self.rest_length)
 
     def pair_dissipation(self, l, l_dot, t):
         del t
-        return 0.5 * self.damping * jnp.sum(l_dot * safe_unit(l), axis=-1) ** 2
+        return spring_dissipation(self.damping, l, l_dot)

@@ -7,14 +7,14 @@ the machine's drift, so the ratio of the two is what decides a change. The earli
 unpacked from git (`git archive REV jaxparticles`) into a temporary directory and imported as
 `jaxparticles_old` (its absolute self-imports renamed).
 
-The workload is the benchmark's (`experiments/benchmark.py`): a float32 cloth of `side x side`
+The workload is the benchmark's (`benchmarks/benchmark.py`): a float32 cloth of `side x side`
 particles, ~6 damped springs per particle, gravity, drag and a soft ground, 100 symplectic Euler
 steps per call; and the gradient of its 100-step loss with respect to (stiffness, damping), with a
 checkpoint at every step. Prints each time (best of `--rounds`) and the ratios old/new (> 1: this
 checkout is faster).
 
-    python experiments/ab_speed.py HEAD~1                      # 16k cloth, pair path
-    python experiments/ab_speed.py HEAD~1 --side 512 --layout grid --rounds 5
+    python benchmarks/ab_speed.py HEAD~1                      # 16k cloth, pair path
+    python benchmarks/ab_speed.py HEAD~1 --side 512 --layout grid --rounds 5
 """
 
 import argparse
@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxparticles as jp
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
 from _timing import interleaved_best_times
 from benchmark import KD, KS, STEPS, build, final_positions, loss
 

@@ -1,7 +1,7 @@
 """Where the time of a 100-step gradient goes, and what a reverse pass cannot avoid.
 
 The issue "Speed and scale" asks for the gradient of a 100-step rollout within 3x its forward
-pass. On the benchmark's cloth (`experiments/benchmark.py`: float32, ~6 damped springs per
+pass. On the benchmark's cloth (`benchmarks/benchmark.py`: float32, ~6 damped springs per
 particle, gravity, drag, soft ground, symplectic Euler) this prints, for each size:
 
 - `jp.simulate`'s forward pass (pair path), and its gradient with respect to (stiffness,
@@ -21,12 +21,14 @@ hand-written adjoints are checked against each other.
 Every time is the best of `--rounds` calls taken round-robin over the rows; ratios are to the
 forward pass of the same implementation in the same run.
 
-    python experiments/gradient_floor.py                 # 1k, 16k, 262k particles
-    python experiments/gradient_floor.py --sides 128 --rounds 3
+    python benchmarks/gradient_floor.py                 # 1k, 16k, 262k particles
+    python benchmarks/gradient_floor.py --sides 128 --rounds 3
 """
 
 import argparse
+import pathlib
 import resource
+import sys
 
 import diffrax
 import jax
@@ -34,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxparticles as jp
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
 from _timing import interleaved_best_times
 from benchmark import KD, KS, STEPS, build, final_positions, hand_adjoint, hand_rollout, loss
 
@@ -50,7 +53,8 @@ def main(argv=None):
     ap.add_argument("--sides", type=int, nargs="+", default=[32, 128, 512], help="cloth side: n = side^2 particles")
     ap.add_argument("--rounds", type=int, default=5, help="timed calls of each row (the best is kept)")
     args = ap.parse_args(argv)
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; XLA defaults: {jp.XLA_DEFAULTS}; float32, {STEPS} steps per call\n")
+    jp.show_config()
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; float32, {STEPS} steps per call\n")
     every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
     for side in args.sides:
         p, system = build(side)

@@ -28,11 +28,13 @@ gradient rows' last column: each gradient's time over the hand-written adjoint's
 On cloths of up to 1024 particles (well conditioned over 100 steps in float32) the hand-written
 adjoint is checked against `jax.grad`.
 
-    python experiments/benchmark.py                  # 1k, 16k, 262k particles
-    python experiments/benchmark.py --sides 32 128 --no-gradients
+    python benchmarks/benchmark.py                  # 1k, 16k, 262k particles
+    python benchmarks/benchmark.py --sides 32 128 --no-gradients
 """
 
 import argparse
+import pathlib
+import sys
 
 import diffrax
 import jax
@@ -40,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxparticles as jp
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
 from _timing import interleaved_best_times, peak_mib
 from baselines import native
 
@@ -48,7 +51,7 @@ TARGET_SHIFT = 0.01  # the gradient rows' loss: distance of the final positions 
 
 
 def build(side, layout="pairs", jp=jp):
-    """The workload's particles and system, built with the package `jp` (`experiments/ab_speed.py`
+    """The workload's particles and system, built with the package `jp` (`benchmarks/ab_speed.py`
     passes an earlier version of it)."""
     p, system = jp.scenes.cloth(nx=side, ny=side, size=1.0, mass=1e-3 * side * side, stiffness=KS,
                                 damping=KD, shear=True, bend=True, drag=DRAG, layout=layout)
@@ -92,7 +95,7 @@ def hand_step(p, springs, naive=False):
     def spring_force(x, v, ks, kd, separations):
         if naive:
             def energy(x):
-                return 0.5 * jnp.sum(ks * (jp.safe_norm(x[i] - x[j]) - rest) ** 2)
+                return 0.5 * jnp.sum(ks * (jp.numerics.safe_norm(x[i] - x[j]) - rest) ** 2)
 
             def dissipation(v):
                 l = x[i] - x[j]
@@ -138,7 +141,7 @@ def hand_adjoint(p, springs, store="states"):
 
     `store="separations"` also stores each step's per-spring separations and relative velocities
     `(S, 3)` in the forward pass, so that the reverse pass reads them instead of gathering them
-    again from the stored state (`experiments/gradient_floor.py` times both)."""
+    again from the stored state (`benchmarks/gradient_floor.py` times both)."""
     if store not in ("states", "separations"):
         raise ValueError(f"hand_adjoint: store must be 'states' or 'separations', got {store!r}")
     i, j = springs.pairs[:, 0], springs.pairs[:, 1]
@@ -219,7 +222,8 @@ def main(argv=None):
     ap.add_argument("--sides", type=int, nargs="+", default=[32, 128, 512], help="cloth side: n = side^2 particles")
     ap.add_argument("--no-gradients", action="store_true", help="forward rows only")
     args = ap.parse_args(argv)
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; XLA defaults: {jp.XLA_DEFAULTS}; float32, dt={DT}, {STEPS} steps per call\n")
+    jp.show_config()
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; float32, dt={DT}, {STEPS} steps per call\n")
     for side in args.sides:
         p, system = build(side)
         _, grid_system = build(side, layout="grid")

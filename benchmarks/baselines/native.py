@@ -1,4 +1,4 @@
-"""Non-JAX baselines for `experiments/benchmark.py`: the same cloth step in plain C (built at
+"""Non-JAX baselines for `benchmarks/benchmark.py`: the same cloth step in plain C (built at
 run time with the system's C compiler) and in NVIDIA Warp's CPU kernels (when `warp-lang` is
 installed: `pip install -e ".[bench]"`). Each returns `run(x, v, steps) -> (x, v)` on numpy
 float32 arrays, or None when its tool is missing."""

@@ -1,6 +1,6 @@
 /* The benchmark's cloth written as plain single-threaded C: the hand-written baseline the
  * issue "Speed and scale" asks jaxparticles to be within 1.5x of. The same model as
- * experiments/benchmark.py: damped springs (the lecture's force law), gravity along -z, linear
+ * benchmarks/benchmark.py: damped springs (the lecture's force law), gravity along -z, linear
  * drag, a soft ground plane z = ground (penalty kg * depth), semi-implicit Euler; pinned
  * particles have inv_m = 0. float32, arrays of structures (x[3 * p + k]).
  * Built and loaded by benchmark.py with `cc -O3 -shared -fPIC`. */
