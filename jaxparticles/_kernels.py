@@ -15,7 +15,7 @@ the particles like the force. A `custom_vjp` has no forward mode, so these rules
 where the solve's adjoint is reverse-only and its solver never differentiates the vector field
 ([`jaxparticles.System.prepare`][] decides).
 
-Which kernel derives a force is chosen by the force: `AbstractForce.derived_force` returns
+Which kernel derives a force is chosen by the force: `AbstractForce.force_kernel` returns
 `None` (derive it from the summed energies), and the pair and grid interaction bases return
 `pair_force` and `grid_force` from here.
 """

@@ -23,11 +23,11 @@ def derive_force(forces, x, v, m, t, *, reverse_mode: bool = False) -> Float[Arr
     `(N, d)` of `forces` on positions `x` and velocities `v` `(N, d)` with masses `m` `(N,)` at
     time `t`: the one place forces are derived.
 
-    A force whose `derived_force` organises its own gradient (pair and grid interactions) adds
+    A force whose `force_kernel` organises its own gradient (pair and grid interactions) adds
     that; every other force contributes to one `jax.grad` of the summed potential energies, one
     of the summed dissipations, and its direct force."""
-    own = [g.derived_force(x, v, t, reverse_mode=reverse_mode) for g in forces]
-    rest = [g for g, o in zip(forces, own) if o is None]
+    kernels = [g.force_kernel() for g in forces]
+    rest = [g for g, k in zip(forces, kernels) if k is None]
     potentials = [g for g in rest if isinstance(g, AbstractPotential)]
     dissipations = [g for g in rest if isinstance(g, AbstractDissipation)]
     f = jnp.zeros_like(x)
@@ -38,9 +38,9 @@ def derive_force(forces, x, v, m, t, *, reverse_mode: bool = False) -> Float[Arr
     for g in rest:
         if isinstance(g, AbstractDirectForce):
             f = f + g.direct_force(x, v, m, t)
-    for o in own:
-        if o is not None:
-            f = f + o
+    for kernel in kernels:
+        if kernel is not None:
+            f = f + kernel(x, v, t, reverse_mode=reverse_mode)
     return f
 
 

@@ -3,11 +3,12 @@
 A force never computes `-∂U/∂x` itself. It declares scalar functions and the
 [`jaxparticles.System`][] derives every force from them with `jax.grad`, in one place
 (`jaxparticles._system`), so the way the gradient is organised can change there alone: a force
-may name a faster way to organise its own gradient (`derived_force`, the pair and grid kernels
+may name a faster way to organise its own gradient (`force_kernel`, the pair and grid kernels
 of `jaxparticles._kernels`), never a hand-derived formula.
 """
 
 import abc
+import functools
 from collections.abc import Callable
 
 import equinox as eqx
@@ -42,12 +43,11 @@ class AbstractForce(eqx.Module):
         that updates velocities without seeing them (`diffrax.SemiImplicitEuler`) would drop it."""
         return False
 
-    def derived_force(self, x: Float[Array, "N d"], v: Float[Array, "N d"], t: Scalar, *,
-                      reverse_mode: bool = False) -> Float[Array, "N d"] | None:
-        """This force's `-∂U/∂x - ∂D/∂v` `(N, d)`, organised by a kernel of its own, or `None`
-        (the default) for [`jaxparticles.System`][] to derive it with the other forces from
-        their summed energies. `reverse_mode`: the kernel may carry a reverse-only rule."""
-        del x, v, t, reverse_mode
+    def force_kernel(self) -> Callable | None:
+        """How this force's `-∂U/∂x - ∂D/∂v` is organised: a function `(x, v, t, *, reverse_mode)
+        -> (N, d)` of its own (a kernel of `jaxparticles._kernels`; `reverse_mode`: it may carry
+        a reverse-only rule), or `None` (the default) for [`jaxparticles.System`][] to derive it
+        with the other forces from their summed energies."""
         return None
 
 
@@ -129,8 +129,8 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
         or `None` (the default: forces are added with segment sums)."""
         return None
 
-    def derived_force(self, x, v, t, *, reverse_mode=False):
-        return _kernels.pair_force(self, x, v, t, reverse_mode=reverse_mode)
+    def force_kernel(self):
+        return functools.partial(_kernels.pair_force, self)
 
     def potential_energy(self, x, m, t):
         del m
@@ -175,8 +175,8 @@ class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
         """`X[q] - X[q + o]` over each offset family's region, one array per offset."""
         return _kernels.grid_separations(self.shape, self.offsets, X)
 
-    def derived_force(self, x, v, t, *, reverse_mode=False):
-        return _kernels.grid_force(self, x, v, t, reverse_mode=reverse_mode)
+    def force_kernel(self):
+        return functools.partial(_kernels.grid_force, self)
 
     def potential_energy(self, x, m, t):
         del m
