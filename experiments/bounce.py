@@ -1,8 +1,8 @@
 """A dropped ball under the three contact models, side by side.
 
 A ball dropped from 1 m onto the ground with coefficient of restitution 0.7: soft contact (the
-damping from `jp.damping_for_restitution`), the lecture's hard model (`jp.HardContactEuler`)
-and exact event-located impacts (`jp.simulate_exact`). Prints the impact times, apex heights and
+damping from `jp.damping_for_restitution`), the lecture's hard model (`contact=jp.HardContact()`)
+and exact event-located impacts (`contact=jp.ExactImpacts()`). Prints the impact times, apex heights and
 energy after each bounce beside the closed form, and saves one plot of height against time.
 
     python experiments/bounce.py
@@ -51,8 +51,8 @@ def main():
     system = jp.System([gravity], colliders=[soft])
     runs = {
         "soft": jp.simulate(system, p, t1=args.t1, dt=1e-5, solver=jp.VelocityVerlet(), saveat=ts),
-        "hard": jp.simulate(system, p, t1=args.t1, dt=1e-4, solver=jp.HardContactEuler(), saveat=ts),
-        "exact": jp.simulate_exact(system, p, t1=args.t1, dt=1e-3, saveat=ts, max_impacts=8),
+        "hard": jp.simulate(system, p, t1=args.t1, dt=1e-4, contact=jp.HardContact(), saveat=ts),
+        "exact": jp.simulate(system, p, t1=args.t1, dt=1e-3, saveat=ts, contact=jp.ExactImpacts(max_impacts=8)),
     }
     v1 = np.sqrt(2 * G * H)
     n = 4

@@ -46,9 +46,10 @@ def test_every_force_and_collider_builds_inside_jit_from_traced_parameters():
         p, system = _every_force_and_collider(k)
         return system.force(p)
 
-    eager, jitted = force(1.0), jax.jit(force)(1.0)
-    assert np.all(np.isfinite(eager))
-    np.testing.assert_allclose(jitted, eager, rtol=1e-5, atol=1e-5)
+    # built from a concrete k (validated at construction) and from a traced one: the same force
+    concrete, traced = jax.jit(lambda: force(1.0))(), jax.jit(force)(1.0)
+    assert np.all(np.isfinite(concrete))
+    np.testing.assert_allclose(traced, concrete, rtol=1e-5, atol=1e-5)
     # a simulation and a gradient with respect to the parameter every one of them was built from
     run = jax.jit(lambda k: jp.simulate(*_every_force_and_collider(k)[::-1], t1=0.01, dt=1e-3).x[-1])
     assert np.all(np.isfinite(run(1.0)))
