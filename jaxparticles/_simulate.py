@@ -518,8 +518,8 @@ def _finish(out: _Solved, s: _Setup, throw: bool) -> Trajectory:
     if out.too_many_impacts is not None:
         conditions.append((out.too_many_impacts, f"more than max_impacts={s.contact.max_impacts} impacts before t1; "
                            "raise ExactImpacts(max_impacts=), or use SoftContact() or HardContact() for resting contact"))
-    conditions.append((nonfinite & (out.result == diffrax.RESULTS.successful), _failure.NONFINITE_STATE))
-    conditions += _failure.diffrax_conditions(out.result, s.max_steps)
+    # (A non-finite state is already in `result` as diffrax's `nonfinite`.)
+    conditions += _failure.diffrax_conditions(result, s.max_steps)
     x, v = _failure.checked((traj.x, traj.v), conditions)
     return eqx.tree_at(lambda t: (t.x, t.v), traj, (x, v))
 
