@@ -138,12 +138,15 @@ def _strides(nl):
     return jnp.asarray(np.cumprod((1,) + nl.cells[:-1]))
 
 
+@eqx.filter_jit
 def _cell_ids(nl, x):
     return jnp.sum(_cell_coords(nl, x) * _strides(nl), axis=-1)
 
 
+@eqx.filter_jit
 def _build(nl, x):
-    """The list for positions `x`, with `nl`'s grid and capacities (jit-able)."""
+    """The list for positions `x`, with `nl`'s grid and capacities, compiled as one program (a
+    build from concrete positions would otherwise dispatch and compile operation by operation)."""
     capacity = nl.capacity
     n, d = x.shape
     n_cells = int(np.prod(nl.cells))

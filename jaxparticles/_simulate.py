@@ -106,22 +106,42 @@ def simulate(
     """
     s = _setup(system, particles, t0, t1, dt, solver, saveat, stepsize_controller, adjoint, max_steps, contact,
                rebuild_every)
+    # Prepared now, while what is concrete is known (`specialize`); then solved as one program.
     field = system.prepare(s.solver, s.adjoint, colliders=isinstance(s.contact, SoftContact))
     solver = s.solver
     if isinstance(s.contact, HardContact):
         solver = HardContactEuler(tuple(c.specialize() for c in system.colliders), s.contact.distance_tol,
                                   s.contact.velocity_tol)
+    events = _impact_events(system, particles) if isinstance(s.contact, ExactImpacts) else None
+    return _run(s, field, solver, particles, events, throw)
+
+
+@eqx.filter_jit
+def _run(s, field, solver, particles, events, throw):
+    """The solve and its failure checks, compiled as one program (called eagerly, the checks would
+    otherwise compile operation by operation; inside a user's `jit` this is inlined)."""
     y0 = (s.x0, particles.v)
     args = (particles.m, particles.free)
     if throw:
         field, solver, y0, args = _failure.cotangents_checked((field, solver, y0, args))
-    if isinstance(s.contact, ExactImpacts):
-        out = _solve_impacts(s, field, solver, y0, args, system)
+    if events is not None:
+        out = _solve_impacts(s, field, solver, y0, args, *events)
     elif s.rebuild_every is not None:
         out = _solve_chunks(s, field, solver, y0, args)
     else:
         out = _solve_whole(s, field, solver, y0, args, particles)
     return _finish(out, s, throw)
+
+
+def _impact_events(system, particles):
+    """The colliders whose impacts are located, and the `(particle, collider)` index pairs that
+    can impact (static: pinned particles, known from concrete `pinned`, never do)."""
+    colliders = tuple(c for c in system.colliders if isinstance(c, AbstractCollider))
+    pairs = [(i, c) for c in range(len(colliders)) for i in range(particles.x.shape[0])]
+    free = concrete(particles.free)
+    if free is not None:
+        pairs = [(i, c) for i, c in pairs if free[i] > 0]
+    return colliders, tuple(pairs)
 
 
 class _Setup(NamedTuple):
@@ -430,21 +450,16 @@ def _solve_chunks(s, field, solver, y0, args):
     return _Solved(ts, xs, vs, result, steps, lost_pairs=lost)
 
 
-def _solve_impacts(s, field, solver, y0, args, system):
+def _solve_impacts(s, field, solver, y0, args, colliders, pairs):
     """Segments between exact impacts: each solve stops at the first impact (a `diffrax.Event`
-    per particle and collider), the impacting velocities are reset, and the next segment starts."""
-    colliders = [c for c in system.colliders if isinstance(c, AbstractCollider)]
+    per `(particle, collider)` of `pairs`), the impacting velocities are reset, and the next
+    segment starts."""
     x0 = y0[0]
     dtype = x0.dtype
     root_finder = s.contact.root_finder
     if root_finder is None:  # as tight as the dtype allows
         tol = tolerance_for(dtype)
         root_finder = optx.Newton(rtol=tol, atol=tol)
-    n = x0.shape[0]
-    pairs = [(i, c) for c in range(len(colliders)) for i in range(n)]
-    free = concrete(args[1])
-    if free is not None:
-        pairs = [(i, c) for i, c in pairs if free[i] > 0]  # pinned particles never impact
 
     def cond(i, c):
         return lambda t, y, args, **kw: colliders[c].signed_distance(y[0][i])

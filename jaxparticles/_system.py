@@ -44,6 +44,23 @@ def derive_force(forces, x, v, m, t, *, reverse_mode: bool = False) -> Float[Arr
     return f
 
 
+# `System`'s evaluations, each compiled as one program (called eagerly, op-by-op dispatch would
+# compile every operation of every force separately); inside a user's `jit` they are inlined.
+@eqx.filter_jit
+def _force(field, x, v, m, t):
+    return field.force(x, v, m, t)
+
+
+@eqx.filter_jit
+def _potential_energy(forces, x, m, t):
+    return sum((f.potential_energy(x, m, t) for f in forces if isinstance(f, AbstractPotential)), jnp.zeros((), x.dtype))
+
+
+@eqx.filter_jit
+def _dissipation(forces, x, v, m, t):
+    return sum((f.dissipation(x, v, m, t) for f in forces if isinstance(f, AbstractDissipation)), jnp.zeros((), x.dtype))
+
+
 class VectorField(eqx.Module):
     r"""The phase-space vector field $(\dot x, \dot v) = (v, f/m)$ of a set of forces, prepared for
     one solve by [`jaxparticles.System.prepare`][]: a diffrax vector field `(t, y, args)` with
@@ -166,19 +183,17 @@ class System(eqx.Module):
 
         Pinned particles are included (the load their pins carry); they do not move under it."""
         x = self.check(p)
-        return self._field().force(x, p.v, p.m, jnp.asarray(t, x.dtype))
+        return _force(self._field(), x, p.v, p.m, jnp.asarray(t, x.dtype))
 
     def potential_energy(self, p: Particles, t: Scalar = 0.0) -> Scalar:
         """Total potential energy (J) of `p` at time `t`, a scalar."""
         x = self.check(p)
-        t = jnp.asarray(t, x.dtype)
-        return sum((f.potential_energy(x, p.m, t) for f in self._all if isinstance(f, AbstractPotential)), jnp.zeros((), x.dtype))
+        return _potential_energy(self._all, x, p.m, jnp.asarray(t, x.dtype))
 
     def dissipation(self, p: Particles, t: Scalar = 0.0) -> Scalar:
         """Total Rayleigh dissipation function `D` (W/2) of `p` at time `t`, a scalar."""
         x = self.check(p)
-        t = jnp.asarray(t, x.dtype)
-        return sum((f.dissipation(x, p.v, p.m, t) for f in self._all if isinstance(f, AbstractDissipation)), jnp.zeros((), x.dtype))
+        return _dissipation(self._all, x, p.v, p.m, jnp.asarray(t, x.dtype))
 
     def energy(self, p: Particles, t: Scalar = 0.0) -> Scalar:
         """Total mechanical energy, kinetic plus potential (J), of `p` at time `t`."""

@@ -46,8 +46,6 @@ def _case(path, failure):
     kwargs = dict(kwargs)
     capacity = kwargs.pop("capacity", 16 if path == "rebuild" else None)
     kwargs = dict(PATHS[path], **kwargs)
-    if path == "rebuild" and "max_steps" in kwargs:
-        pytest.skip("fixed chunks of rebuild_every steps cannot exhaust a step budget (checked at set-up)")
     if path == "exact" and failure == "step budget":
         # Exact impacts' own budget: more impacts than max_impacts (three particles bouncing on
         # the ground, each about every 0.64 s).
@@ -65,7 +63,9 @@ def _case(path, failure):
     return k, run, message
 
 
-CASES = [(p, f) for p in PATHS for f in FAILURES]
+# Fixed chunks of `rebuild_every` steps cannot exhaust a step budget: `max_steps` with
+# `rebuild_every` is a ValueError at set-up (test_bad_choices_... below), not a run-time failure.
+CASES = [(p, f) for p in PATHS for f in FAILURES if (p, f) != ("rebuild", "step budget")]
 # Every failure goes through the one check (`jaxparticles._failure.checked`), so each path is
 # tried under every transformation for one failure, and under jit for the others (each of which
 # also comes back as a value with throw=False, below).

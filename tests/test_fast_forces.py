@@ -42,8 +42,10 @@ class _ReverseMode:
 _reverse_mode = _ReverseMode
 
 
+@eqx.filter_jit
 def _energy_forces(system, p):
-    """-dU/dx - dD/dv from the totals the forces declare, with one global jax.grad each."""
+    """-dU/dx - dD/dv from the totals the forces declare, with one global jax.grad each
+    (compiled as one program)."""
     potential = lambda x: sum(f.potential_energy(x, p.m, 0.0) for f in system.forces + system.colliders if isinstance(f, jp.AbstractPotential))
     dissipation = lambda v: sum(f.dissipation(p.x, v, p.m, 0.0) for f in system.forces + system.colliders if isinstance(f, jp.AbstractDissipation))
     return -jax.grad(potential)(p.x) - jax.grad(dissipation)(p.v)
@@ -52,7 +54,7 @@ def _energy_forces(system, p):
 def test_pair_path_equals_minus_grad_of_the_total_energy(x64):
     # A cloth with structural, shear and bend springs, per-spring stiffness, damping, gravity,
     # drag and a soft sphere: the system's force (pair path for the springs) against the
-    # global gradient of the declared energy and dissipation, and against the lecture's law.
+    # global gradient of the declared energy and dissipation, and against Witkin's law.
     p, system = jp.scenes.cloth(nx=7, ny=6, shear=True, bend=True, drag=0.1)
     springs = system.forces[1]
     ks = 50.0 + 10.0 * jnp.arange(springs.pairs.shape[0]) % 7

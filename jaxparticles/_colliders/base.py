@@ -27,13 +27,13 @@ class Contact(eqx.Module):
     - `damping` $c$ (N·s/m): normal damping force $-c\, s(\delta)\, v_N$, switched on smoothly
         over the first `damping_width` of depth ($s$ rises from 0 to 1 as a smoothstep).
         [`jaxparticles.damping_for_restitution`][] gives $c$ for a wanted restitution.
-    - `friction` $k_f$ (s/m, the lecture's linear model): $f_f = -k_f N v_T$ with $N = k\delta$.
+    - `friction` $k_f$ (s/m, Witkin's linear model): $f_f = -k_f N v_T$ with $N = k\delta$.
     - `mu` $\mu$ (Coulomb, dimensionless): $f_f = -\mu N v_T / \sqrt{|v_T|^2 + \varepsilon^2}$.
     - `friction_eps` $\varepsilon$ (m/s): the Coulomb smoothing speed, `> 0`. A particle held by
         static friction creeps at a speed of order $\varepsilon$.
     - `damping_width` (m): see `damping`; 0 switches damping on abruptly at contact.
 
-    Hard model (the lecture's, [`jaxparticles.HardContactEuler`][]): `restitution` $k_r$ in
+    Hard model (Witkin's, [`jaxparticles.HardContactEuler`][]): `restitution` $k_r$ in
     [0, 1] in $v' = v_T - k_r v_N$, and `friction` $k_f$ in $f_f = -k_f(-n\cdot f)v_T$.
     """
 
@@ -85,7 +85,7 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     """A collider: a signed distance `d(x)` (positive outside, m) and a [`jaxparticles.Contact`][].
 
     Its outward normal is $\\nabla d$, computed with `jax.grad`. Subclasses implement
-    `signed_distance` for one point and `_dim` checks; the soft contact energy and dissipation
+    `signed_distance` for one point and the `dim` property; the soft contact energy and dissipation
     are shared here.
     """
 
@@ -95,12 +95,14 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     def signed_distance(self, x: Float[Array, " d"]) -> Scalar:
         """Signed distance (m) of one point `x` `(d,)` from the surface: > 0 outside."""
 
+    @property
     @abc.abstractmethod
     def dim(self) -> int | None:
-        """The spatial dimension the geometry is defined in, or None for any."""
+        """The spatial dimension the geometry is defined in, or None for any (a property, as
+        [`jaxparticles.Particles.dim`][] is)."""
 
     def check(self, x):
-        d = self.dim()
+        d = self.dim
         if d is not None and d != x.shape[-1]:
             raise ValueError(f"{type(self).__name__}: is {d}-dimensional but the particles have dimension {x.shape[-1]}")
         return x

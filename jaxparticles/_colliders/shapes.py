@@ -61,6 +61,7 @@ class Plane(AbstractCollider):
         self.normal_vector = n / safe_norm(n)
         self.contact = _contact("Plane", contact, kwargs)
 
+    @property
     def dim(self):
         return self.point.shape[0]
 
@@ -94,6 +95,7 @@ class Sphere(AbstractCollider):
         self.radius, self.inside = radius, bool(inside)
         self.contact = _contact("Sphere", contact, kwargs)
 
+    @property
     def dim(self):
         return self.center.shape[0]
 
@@ -121,6 +123,7 @@ class Box(AbstractCollider):
         self.inside = bool(inside)
         self.contact = _contact("Box", contact, kwargs)
 
+    @property
     def dim(self):
         return self.center.shape[0]
 
@@ -146,6 +149,7 @@ class SDF(AbstractCollider):
         self.fn = wrap_fn(fn, "SDF.fn")
         self.contact = _contact("SDF", contact, kwargs)
 
+    @property
     def dim(self):
         return None
 
