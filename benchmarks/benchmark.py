@@ -1,6 +1,6 @@
 """Speed of `jp.simulate` against hand-written baselines, measured in one run.
 
-The workload (issue "Speed and scale"): a float32 cloth with structural, shear and bend springs
+The workload: a float32 cloth with structural, shear and bend springs
 (~6 per particle, damped), gravity, drag and a soft ground, semi-implicit (symplectic) Euler,
 in particle-steps per second at steady state (100 steps per compiled call; the best of 5
 calls, taken round-robin over the rows so that a drift in the machine's speed during the run
@@ -9,7 +9,7 @@ biases no row against another):
 - `jaxparticles`: `jp.simulate` with the system's energy-derived forces (the pair path);
 - `JAX, -grad of summed energy`: `jax.grad` of the total spring energy over `x[pairs]` (the
   naive derivation, a row scatter);
-- `JAX, hand-written forces`: the lecture's force law written out, one scalar `segment_sum`
+- `JAX, hand-written forces`: Witkin's force law written out, one scalar `segment_sum`
   per component, in a `lax.scan`;
 - `numpy`: vectorised, `np.bincount` scatters (10 steps per call);
 - `jaxparticles ... GridSprings`: the same cloth declared as a grid (`layout="grid"`): the

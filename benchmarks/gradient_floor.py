@@ -1,7 +1,7 @@
 """Where the time of a 100-step gradient goes, and what a reverse pass cannot avoid.
 
-The issue "Speed and scale" asks for the gradient of a 100-step rollout within 3x its forward
-pass. On the benchmark's cloth (`benchmarks/benchmark.py`: float32, ~6 damped springs per
+How close can the gradient of a 100-step rollout come to its forward pass? On the benchmark's
+cloth (`benchmarks/benchmark.py`: float32, ~6 damped springs per
 particle, gravity, drag, soft ground, symplectic Euler) this prints, for each size:
 
 - `jp.simulate`'s forward pass (pair path), and its gradient with respect to (stiffness,

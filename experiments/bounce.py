@@ -1,7 +1,7 @@
 """A dropped ball under the three contact models, side by side.
 
 A ball dropped from 1 m onto the ground with coefficient of restitution 0.7: soft contact (the
-damping from `jp.damping_for_restitution`), the lecture's hard model (`contact=jp.HardContact()`)
+damping from `jp.damping_for_restitution`), Witkin's hard model (`contact=jp.HardContact()`)
 and exact event-located impacts (`contact=jp.ExactImpacts()`). Prints the impact times, apex heights and
 energy after each bounce beside the closed form, and saves one plot of height against time.
 

@@ -1,10 +1,10 @@
-"""Independent references for the tests: the lecture's explicit force laws, written out in numpy."""
+"""Independent references for the tests: Witkin's explicit force laws, written out in numpy."""
 
 import numpy as np
 
 
 def lecture_spring_forces(x, v, pairs, ks, kd, r):
-    """The lecture's damped spring, accumulated per particle:
+    """Witkin's damped spring, accumulated per particle:
     f1 = -[ks(|l| - r) + kd (l_dot . l)/|l|] l/|l|, f2 = -f1, with l = x1 - x2."""
     x, v = np.asarray(x, float), np.asarray(v, float)
     pairs = np.asarray(pairs)

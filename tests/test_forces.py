@@ -1,4 +1,4 @@
-"""Each force law against the lecture's explicit formula, and force == -grad(energy)."""
+"""Each force law against Witkin's explicit formula, and force == -grad(energy)."""
 
 import jax
 import jax.numpy as jnp
@@ -82,7 +82,7 @@ def test_coincidence_constraint_matches_lecture(x64):
 
 
 def test_distance_constraint_matches_lecture_spring(x64):
-    # The distance behaviour function with E = ks/2 c.c is the damped spring of the lecture,
+    # The distance behaviour function with E = ks/2 c.c is Witkin's damped spring,
     # vectorised over (M, 2) index pairs with per-constraint coefficients.
     p = _random_state(jax.random.key(6), 6, 3)
     pairs = np.array([[0, 1], [2, 3], [4, 5], [1, 4]])

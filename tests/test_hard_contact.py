@@ -1,4 +1,4 @@
-"""The lecture's hard contact model: restitution per bounce, resting contact, linear friction."""
+"""Witkin's hard contact model: restitution per bounce, resting contact, linear friction."""
 
 import diffrax
 import jax
@@ -57,7 +57,7 @@ def test_resting_particle_stays_put_for_ten_seconds(x64):
 
 
 def test_linear_friction_closed_form(x64):
-    # Resting on a level plane, the lecture's f_f = -k_f (-n.f) v_T = -k_f m g v_T gives
+    # Resting on a level plane, Witkin's f_f = -k_f (-n.f) v_T = -k_f m g v_T gives
     # v_T(t) = v_T(0) exp(-k_f g t) (to the O(dt) of the step).
     kf = 0.3
     system = jp.System([jp.Gravity(DOWN)], colliders=[jp.Plane(jnp.zeros(2), UP, friction=kf)])

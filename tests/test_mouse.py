@@ -1,4 +1,4 @@
-"""The mouse spring: the lecture's damped spring from the pointer to one particle."""
+"""The mouse spring: Witkin's damped spring from the pointer to one particle."""
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +10,7 @@ from helpers import lecture_spring_forces
 
 
 def test_mouse_spring_is_the_lecture_damped_spring_to_a_still_anchor(x64):
-    # The force on the grabbed particle equals the lecture's damped spring (rest length 0)
+    # The force on the grabbed particle equals Witkin's damped spring (rest length 0)
     # between it and a particle at the anchor that does not move; every other particle is free.
     key = jax.random.key(0)
     x, v = jax.random.normal(key, (5, 3)), jax.random.normal(jax.random.key(1), (5, 3))

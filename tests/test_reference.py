@@ -24,7 +24,7 @@ def test_random_spring_network_matches_scipy(x64):
     free[0] = 0.0
     v0[0] = 0.0
 
-    def rhs(t, y):  # the lecture's derivative loop, written independently in numpy
+    def rhs(t, y):  # Witkin's derivative loop, written independently in numpy
         x, v = y[: n * d].reshape(n, d), y[n * d :].reshape(n, d)
         f = m[:, None] * g - k_drag * v + lecture_spring_forces(x, v, pairs, ks, kd, r)
         return np.concatenate([v.ravel(), (free[:, None] * f / m[:, None]).ravel()])

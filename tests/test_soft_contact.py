@@ -100,7 +100,7 @@ def test_smooth_damping_switch_changes_restitution_only_slightly(x64):
 
 def test_linear_friction_decays_tangential_velocity_exponentially(x64):
     # At rest depth on a level plane the normal force is m g, so f_f = -k_f m g v_T and
-    # v_T(t) = v_T(0) exp(-k_f g t): the lecture's linear friction, closed form.
+    # v_T(t) = v_T(0) exp(-k_f g t): Witkin's linear friction, closed form.
     k, m, kf = 1e5, 0.5, 0.2
     plane = jp.Plane(jnp.zeros(3), _up(3), stiffness=k, damping=jp.damping_for_restitution(0.1, k, m), friction=kf)
     p = jp.Particles(jnp.array([[0.0, 0.0, -m * G / k]]), jnp.array([[1.5, -0.5, 0.0]]), m=m)

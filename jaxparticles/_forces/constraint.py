@@ -9,7 +9,7 @@ from .base import AbstractDissipation, AbstractPotential, wrap_fn
 
 
 class Coincidence(eqx.Module):
-    r"""The lecture's behaviour function $c(x_1, x_2) = x_1 - x_2$: the two particles should
+    r"""Witkin's behaviour function $c(x_1, x_2) = x_1 - x_2$: the two particles should
     be at the same place. Call with positions `(2, d)`; returns `(d,)`."""
 
     def __call__(self, xs):
@@ -17,7 +17,7 @@ class Coincidence(eqx.Module):
 
 
 class Distance(eqx.Module):
-    r"""The lecture's behaviour function $c(x_1, x_2) = |x_1 - x_2| - r$: the particles should
+    r"""Witkin's behaviour function $c(x_1, x_2) = |x_1 - x_2| - r$: the particles should
     be `r` apart. Call with positions `(2, d)`; returns a scalar. `r` (m) is a differentiable leaf.
     Finite, with finite gradients, at $x_1 = x_2$."""
 
@@ -32,12 +32,12 @@ class Distance(eqx.Module):
 
 
 class Constraint(AbstractPotential, AbstractDissipation):
-    r"""A behaviour function made a force: the lecture's generalised spring.
+    r"""A behaviour function made a force: Witkin's generalised spring.
 
     For a behaviour function $c$ of the positions of the chosen particles (zero when things are
     "happy"), the energy $E = \tfrac{k_s}{2} c \cdot c$ and the dissipation
     $D = \tfrac{k_d}{2} \dot c \cdot \dot c$ with $\dot c = \tfrac{\partial c}{\partial x} v$
-    give, by `jax.grad`, the lecture's
+    give, by `jax.grad`, Witkin's
     $f_i = \tfrac{\partial c}{\partial x_i}^{\!\top} (-k_s c - k_d \dot c)$.
 
     **Arguments:**

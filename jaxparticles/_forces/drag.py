@@ -6,7 +6,7 @@ from .base import AbstractDissipation
 
 
 class Drag(AbstractDissipation):
-    r"""Viscous drag, the lecture's $f_\text{drag} = -k_\text{drag} v$, from the dissipation
+    r"""Viscous drag, Witkin's $f_\text{drag} = -k_\text{drag} v$, from the dissipation
     $D = \tfrac12 \sum_i k_i |v_i|^2$.
 
     **Arguments:**

@@ -6,7 +6,7 @@ from .base import AbstractPotential
 
 
 class Gravity(AbstractPotential):
-    r"""Uniform gravity, the lecture's $f_\text{grav} = m G$, from the energy
+    r"""Uniform gravity, Witkin's $f_\text{grav} = m G$, from the energy
     $U = -\sum_i m_i\, G \cdot x_i$.
 
     **Arguments:**

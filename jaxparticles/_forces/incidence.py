@@ -19,8 +19,8 @@ class PairIncidence(eqx.Module):
     `pairs`, so the sums below add in the same order as a `segment_sum` over the pairs.
 
     Adding per-pair values into their particles then needs no scatter: each particle gathers
-    its own pairs (`accumulate`). On XLA:CPU that is ~1.5x faster than the two scalar segment
-    sums per component it replaces (cloth, 16k particles; `experiments/benchmark.py`).
+    its own pairs (`accumulate`), a gather, where a segment sum is a scatter (slow on XLA:CPU;
+    `benchmarks/benchmark.py` times both).
 
     Built from concrete `pairs` `(S, 2)` outside `jit` (`PairIncidence.build`); the tables are
     integer arrays of shapes `(K1, N')` and `(K2, N')`, `K` the largest number of pairs at one
@@ -57,10 +57,8 @@ class PairIncidence(eqx.Module):
         adds its pair forces).
 
         Each row gets its own appended zero, so XLA:CPU computes each row's values in a kernel of
-        their own, split evenly over its threads; one padded `(d, S + 1)` block is split along
-        its `d` rows (2:1 for 3 components on two threads). Per row, `simulate` on a
-        262k-particle cloth ran 0.98-1.21x as fast over seven in-process A/B runs, its gradient
-        1.01-1.17x (1.00-1.07x and 1.01-1.05x at 16k)."""
+        their own, split evenly over its threads; one padded `(d, S + 1)` block would be split
+        along its `d` rows (2:1 for 3 components on two threads)."""
         zero = jnp.zeros((1,), a[0].dtype)
         rows = [jnp.concatenate([row, zero]) for row in a]
         f = jnp.stack([jnp.sum(row[self.second], 0) - jnp.sum(row[self.first], 0) for row in rows], axis=1)

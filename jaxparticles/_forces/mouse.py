@@ -8,13 +8,13 @@ from .spring_law import spring_dissipation, spring_energy
 
 class MouseSpring(AbstractPotential, AbstractDissipation):
     r"""A damped zero-length spring from an `anchor` point (the mouse pointer) to one particle:
-    the lecture's basic user interaction, pulling a system around.
+    Witkin's basic user interaction, pulling a system around.
 
     With $l = x_i - a$ for the grabbed particle `i` and a still anchor,
 
     $$U = \alpha\, \tfrac{k_s}{2} |l|^2, \qquad D = \alpha\, \tfrac{k_d}{2} \Big(v_i \cdot \tfrac{l}{|l|}\Big)^2,$$
 
-    so $f_i = -\alpha\,[k_s |l| + k_d\, v_i \cdot \hat l]\,\hat l$ (the lecture's damped spring
+    so $f_i = -\alpha\,[k_s |l| + k_d\, v_i \cdot \hat l]\,\hat l$ (Witkin's damped spring
     with rest length 0), where $\alpha$ is `active` (1 while the button is held, 0 after release).
 
     `anchor`, `index` and `active` are dynamic leaves: one compiled step serves every drag,

@@ -8,13 +8,13 @@ from .spring_law import spring_dissipation, spring_energy
 
 
 class Springs(AbstractPairInteraction):
-    r"""Damped springs between pairs of particles (the lecture's damped spring), vectorised.
+    r"""Damped springs between pairs of particles (Witkin's damped spring), vectorised.
 
     With $l = x_1 - x_2$ for each pair, the energy and the dissipation are
 
     $$U = \sum_s \tfrac{k_s}{2} (|l| - r)^2, \qquad D = \sum_s \tfrac{k_d}{2} \Big(\dot l \cdot \tfrac{l}{|l|}\Big)^2,$$
 
-    whose negative gradients are the lecture's force law
+    whose negative gradients are Witkin's force law
     $f_1 = -\big[k_s(|l| - r) + k_d\, \dot l \cdot l/|l|\big]\, l/|l|$, $f_2 = -f_1$.
     At $l = 0$ (coincident ends) the direction is undefined; the force along it is taken as 0
     and every value and gradient stays finite.

@@ -8,13 +8,13 @@ from .base import AbstractPartitionedSolver
 
 
 class HardContactEuler(AbstractPartitionedSolver):
-    r"""The lecture's hard contact model on a symplectic-Euler step, for point–collider contact.
+    r"""Witkin's hard contact model on a symplectic-Euler step, for point–collider contact.
 
     Each step of size $h$, for every collider (signed distance $d$, normal $n = \nabla d$):
 
     1. **Resting contact.** A particle on the surface, $|d| < \epsilon_x$ and $|n\cdot v| < \epsilon_v$,
        that is pushed into it ($n\cdot f < 0$) has the pushing force cancelled, $f_c = (-n\cdot f)\,n$
-       ("the wall pushes back"), and feels the lecture's linear friction
+       ("the wall pushes back"), and feels Witkin's linear friction
        $f_f = -k_f\,(-n\cdot f)\,v_T$; what is left of its (tiny) approach speed is dropped.
     2. **Step.** $v \leftarrow v + h f/m$, $x \leftarrow x + h v$ (order 1).
     3. **Colliding contact.** A particle with $d < \epsilon_x$ moving into the surface ($n\cdot v < 0$)
