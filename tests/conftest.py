@@ -4,6 +4,13 @@ import sys
 import jax
 import pytest
 
+# Most of the suite's time is XLA compiling many small programs once each. The tests check
+# physics (values, derivatives, errors), not generated code, so they compile with XLA's cheap
+# backend settings (backend optimisation level 0, LLVM without its expensive passes; the HLO
+# passes still run, so the programs compute the same operations): about a
+# sixth less time. The benchmarks in benchmarks/ time the default settings users get.
+jax.config.update("jax_disable_most_optimizations", True)
+
 # The experiments' problem definitions (`experiments/problems.py`), shared with the tests.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
 
