@@ -1,4 +1,4 @@
-"""In-process A/B of `jp.simulate`'s speed: this checkout against an earlier commit.
+"""`jp.simulate`'s speed in this checkout against an earlier commit, both timed in one process.
 
 Timing noise on a small shared machine is larger than the gains a change to the force paths
 brings (the same benchmark row moves by up to ~1.7x between runs, and not uniformly across

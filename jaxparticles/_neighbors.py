@@ -89,9 +89,18 @@ def neighbor_list(x, cutoff, *, skin=0.0, capacity=None, cell_capacity=None, low
     raw = concrete(x)
     if raw is None:
         raise ValueError("neighbor_list: x must be concrete (build the list outside jax.jit; update it inside)")
-    # Concrete positions, so the list is built now, also when called inside `jax.jit`.
+    if not _staging():  # the jitted build runs now, as one program
+        return _neighbor_list(x, raw, cutoff, skin, capacity, cell_capacity, lower, upper)
+    # Inside `jax.jit`: the positions are concrete, so the list is still built now (evaluated
+    # operation by operation, as JAX evaluates at trace time).
     with jax.ensure_compile_time_eval():
         return _neighbor_list(x, raw, cutoff, skin, capacity, cell_capacity, lower, upper)
+
+
+def _staging() -> bool:
+    """Whether an operation on constants would be staged into a trace now (inside `jax.jit`)
+    rather than run."""
+    return isinstance(jnp.zeros(()) + 0, jax.core.Tracer)
 
 
 def _neighbor_list(x, raw, cutoff, skin, capacity, cell_capacity, lower, upper):
@@ -145,8 +154,8 @@ def _cell_ids(nl, x):
 
 @eqx.filter_jit
 def _build(nl, x):
-    """The list for positions `x`, with `nl`'s grid and capacities, compiled as one program (a
-    build from concrete positions would otherwise dispatch and compile operation by operation)."""
+    """The list for positions `x`, with `nl`'s grid and capacities, compiled as one program
+    (called eagerly, it would dispatch and compile operation by operation)."""
     capacity = nl.capacity
     n, d = x.shape
     n_cells = int(np.prod(nl.cells))
