@@ -11,16 +11,21 @@ import optimistix as optx
 import jaxparticles as jp
 
 _NEWTON = dict(root_finder=optx.Newton(rtol=1e-13, atol=1e-13))
+# jaxparticles' implicit steps with their linear (and Newton) solves far below the errors measured.
+_TIGHT = dict(rtol=1e-13, atol=1e-13, max_cg_steps=2000, newton_rtol=1e-11, newton_atol=1e-12)
 
 # name, solver, theoretical order, coarsest dt: the convergence problem's fixed-step solvers.
 CONVERGENCE_SOLVERS = [
     ("diffrax.Euler", diffrax.Euler(), 1, 1 / 200),
     ("jp.SymplecticEuler", jp.SymplecticEuler(), 1, 1 / 200),
     ("diffrax.ImplicitEuler", diffrax.ImplicitEuler(**_NEWTON), 1, 1 / 200),
+    ("jp.ImplicitEuler", jp.ImplicitEuler(**_TIGHT), 1, 1 / 200),
     ("diffrax.Heun", diffrax.Heun(), 2, 1 / 100),
     ("diffrax.Midpoint", diffrax.Midpoint(), 2, 1 / 100),
     ("diffrax.Ralston", diffrax.Ralston(), 2, 1 / 100),
     ("jp.VelocityVerlet", jp.VelocityVerlet(), 2, 1 / 100),
+    ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(**_TIGHT), 2, 1 / 100),
+    ("jp.ImplicitMidpoint(newton=True)", jp.ImplicitMidpoint(newton=True, **_TIGHT), 2, 1 / 100),
     ("diffrax.Bosh3", diffrax.Bosh3(), 3, 1 / 50),
     ("diffrax.Kvaerno3", diffrax.Kvaerno3(**_NEWTON), 3, 1 / 50),
     ("diffrax.Kvaerno4", diffrax.Kvaerno4(**_NEWTON), 4, 1 / 25),

@@ -54,6 +54,7 @@ from ._simulate import (
     simulate_rebuilding as simulate_rebuilding,
 )
 from ._solver.hard_contact import HardContactEuler as HardContactEuler
+from ._solver.implicit import ImplicitEuler as ImplicitEuler, ImplicitMidpoint as ImplicitMidpoint
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
 from ._system import System as System, VectorField as VectorField

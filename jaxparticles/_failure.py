@@ -24,8 +24,10 @@ _HINTS = {
     "dt_min_reached": "the adaptive step size fell below the controller's dtmin: the system is too "
     "stiff for this solver here. Use an implicit solver (diffrax.Kvaerno5()), a smaller stiffness, "
     "or a lower dtmin.",
-    "nonlinear_max_steps_reached": "an implicit solver's root finder did not converge. Use a smaller "
-    "dt, or pass the solver a root_finder with looser rtol/atol (e.g. diffrax.VeryChord(rtol=1e-8, atol=1e-8)).",
+    "nonlinear_max_steps_reached": "an implicit solver's root finder (or its linear solve) did not converge. "
+    "Use a smaller dt, or looser tolerances or a larger budget: for jaxparticles.ImplicitEuler/ImplicitMidpoint "
+    "rtol=, atol=, max_cg_steps= (conjugate gradients) or max_newton_steps= (newton=True); for diffrax's "
+    "implicit solvers a root_finder with looser rtol/atol (e.g. diffrax.VeryChord(rtol=1e-8, atol=1e-8)).",
     "nonlinear_divergence": "an implicit solver's root finder diverged. Use a smaller dt, a Newton root finder "
     "(root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
     "adaptive stepsize_controller so that diverging steps are retried smaller.",

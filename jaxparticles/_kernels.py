@@ -42,7 +42,7 @@ def pair_gradients(g, l, l_dot, t, *family):
 # -- pairs given by index ---------------------------------------------------------------------
 
 
-def _by_component(g) -> bool:
+def by_component(g) -> bool:
     """Whether the pair interaction `g` is evaluated components-first: with incidence tables
     (`g.pair_incidence()`), per-pair values are laid out `(d, S)`, each component a contiguous
     row, pair terms are evaluated one pair at a time under `jax.vmap` along the rows, and each
@@ -53,9 +53,9 @@ def _by_component(g) -> bool:
 
 def _differences(g, a):
     """`a[i] - a[j]` for every pair `(i, j)` of `g`: `(d, S)` components-first (see
-    `_by_component`), else `(S, d)`."""
+    `by_component`), else `(S, d)`."""
     i, j = g.pairs[:, 0], g.pairs[:, 1]
-    if _by_component(g):
+    if by_component(g):
         return jnp.stack([a[:, k][i] - a[:, k][j] for k in range(a.shape[1])])
     return a[i] - a[j]
 
@@ -70,13 +70,13 @@ def _per_pair_axes(g):
 def _pair_terms(g, l, l_dot, t):
     """`pair_gradients` of `g` at separations `l` and relative velocities `l_dot`, laid out as
     `_differences` gives them; components-first, one pair at a time under `jax.vmap`."""
-    if not _by_component(g):
+    if not by_component(g):
         return pair_gradients(g, l, l_dot, t)
     one = lambda g, l, l_dot: pair_gradients(g, l[None], l_dot[None], t)[0]
     return jax.vmap(one, in_axes=(_per_pair_axes(g), 1, 1), out_axes=1)(g, l, l_dot)
 
 
-def _add_to_particles(g, a, n):
+def add_to_particles(g, a, n):
     """`f_j += a_s`, `f_i -= a_s` for every pair `s = (i, j)` of `g`, into `n` particles, from
     per-pair values laid out as `_differences` gives them (components-first, also as a sequence
     of rows).
@@ -84,14 +84,14 @@ def _add_to_particles(g, a, n):
     With incidence tables each particle gathers its own pairs; otherwise two scalar segment
     sums per component (on XLA:CPU faster than one over the concatenated ends, and far faster
     than a row scatter)."""
-    if _by_component(g):
+    if by_component(g):
         return g.pair_incidence().accumulate_by_component(a, n)
     i, j = g.pairs[:, 0], g.pairs[:, 1]
     return jnp.stack([jax.ops.segment_sum(a[:, k], j, n) - jax.ops.segment_sum(a[:, k], i, n) for k in range(a.shape[1])], axis=1)
 
 
 def _pair_force_plain(g, x, v, t):
-    return _add_to_particles(g, _pair_terms(g, _differences(g, x), _differences(g, v), t), x.shape[0])
+    return add_to_particles(g, _pair_terms(g, _differences(g, x), _differences(g, v), t), x.shape[0])
 
 
 def _with_reverse_rule(plain, pullback):
@@ -135,11 +135,11 @@ def _pair_pullback(arrays, static, x, v, t, c):
     _, pullback = jax.vjp(local, arrays, _differences(g, x), _differences(g, v), t)
     c_arrays, c_l, c_l_dot, c_t = pullback(-_differences(g, _computed_once(c)))
     # l = x_i - x_j: x_i receives +c_l, x_j receives -c_l (the force's addition, negated). Both
-    # cotangents are added in one `_add_to_particles`, as `2d` components: with incidence
+    # cotangents are added in one `add_to_particles`, as `2d` components: with incidence
     # tables that is one pass over the tables.
     n, d = x.shape
-    both = [*c_l, *c_l_dot] if _by_component(g) else jnp.concatenate([c_l, c_l_dot], axis=1)
-    both = -_add_to_particles(g, both, n)
+    both = [*c_l, *c_l_dot] if by_component(g) else jnp.concatenate([c_l, c_l_dot], axis=1)
+    both = -add_to_particles(g, both, n)
     return c_arrays, both[:, :d], both[:, d:], c_t
 
 
@@ -172,7 +172,7 @@ def grid_separations(shape, offsets, X):
     return out
 
 
-def _grid_scatter(g, grads, like, nodes=False):
+def grid_scatter(g, grads, like, nodes=False):
     """`F[q] -= a`, `F[q + o] += a` for every family's per-pair values `a` `(d, *region)`, on a
     grid shaped like `like`: `(d, *shape)`, or with `nodes` the `_to_nodes` layout. In-place
     adds into shifted slices."""
@@ -217,7 +217,7 @@ def _grid_force_plain(g, x, v, t):
     X, V = _to_nodes(g, x), _to_nodes(g, v)
     pairs = zip(_node_separations(g, X), _node_separations(g, V))
     grads = [pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(pairs)]
-    F = _grid_scatter(g, grads, X, nodes=True)
+    F = grid_scatter(g, grads, X, nodes=True)
     return jnp.moveaxis(F, 1, -1).reshape(x.shape)
 
 
@@ -236,7 +236,7 @@ def _grid_pullback(arrays, static, x, v, t, c):
     c_arrays, c_l, c_l_dot, c_t = pullback([-s for s in separations(C)])
     # l = X[q] - X[q + o]: q receives +c_l, q + o receives -c_l (the force's addition, negated).
     n, d = x.shape
-    back = lambda c_k: (-_grid_scatter(g, c_k, X)).reshape(d, n).T
+    back = lambda c_k: (-grid_scatter(g, c_k, X)).reshape(d, n).T
     return c_arrays, back(c_l), back(c_l_dot), c_t
 
 

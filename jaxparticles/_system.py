@@ -6,13 +6,21 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
+from ._hessian import AutodiffHessian, Linearisation
 from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPotential
 from ._particles import Particles, kinetic_energy
 from ._solver.base import AbstractPartitionedSolver
 
 # Solvers that only evaluate the vector field, never its Jacobian (a whitelist: implicit and
-# any future Jacobian-using solvers must see a vector field that supports `jax.jvp`).
-_EXPLICIT_SOLVERS = (AbstractPartitionedSolver, diffrax.AbstractERK, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.ReversibleHeun)
+# any future Jacobian-using solvers must see a vector field that supports `jax.jvp`), besides
+# the partitioned solvers that say they are explicit.
+_EXPLICIT_SOLVERS = (diffrax.AbstractERK, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.ReversibleHeun)
+
+
+def _explicit(solver) -> bool:
+    if isinstance(solver, AbstractPartitionedSolver):
+        return not solver.implicit
+    return isinstance(solver, _EXPLICIT_SOLVERS)
 # Adjoints that differentiate in reverse mode only. (Not BacksolveAdjoint: its own solver may
 # be implicit, and would take `jax.jvp` of the vector field's vjp.)
 _REVERSE_ONLY_ADJOINTS = (diffrax.RecursiveCheckpointAdjoint,)
@@ -42,6 +50,28 @@ def derive_force(forces, x, v, m, t, *, reverse_mode: bool = False) -> Float[Arr
         if kernel is not None:
             f = f + kernel(x, v, t, reverse_mode=reverse_mode)
     return f
+
+
+def linearise(forces, x, v, m, t) -> Linearisation:
+    r"""`forces` linearised at positions `x`, velocities `v` `(N, d)`, masses `m` `(N,)`, time
+    `t`, for an implicit step: symmetric positive semi-definite approximations of the stiffness
+    $\partial^2 U/\partial x^2$ and damping $\partial^2 D/\partial v^2$. A force's own
+    `hessian` where it has one (pair and grid interactions: per-pair blocks, projected), the
+    exact Hessians of the other potentials' and dissipations' summed energies (`jax.linearize`);
+    direct forces are not in it (see `jaxparticles._hessian`)."""
+    parts, potentials, dissipations = [], [], []
+    for g in forces:
+        h = g.hessian(x, v, t)
+        if h is not None:
+            parts.append(h)
+            continue
+        if isinstance(g, AbstractPotential):
+            potentials.append(g)
+        if isinstance(g, AbstractDissipation):
+            dissipations.append(g)
+    if potentials or dissipations:
+        parts.append(AutodiffHessian.build(potentials, dissipations, x, v, m, t))
+    return Linearisation(tuple(parts))
 
 
 # `System`'s evaluations, each compiled as one program (called eagerly, op-by-op dispatch would
@@ -80,6 +110,10 @@ class VectorField(eqx.Module):
     def force(self, x, v, m, t) -> Float[Array, "N d"]:
         """Total force (N) `(N, d)`; see `derive_force`."""
         return derive_force(self.forces or (), x, v, m, t, reverse_mode=self.reverse_mode)
+
+    def linearise(self, x, v, m, t) -> Linearisation:
+        """The forces linearised at `(x, v, t)` for an implicit step; see `linearise`."""
+        return linearise(self.forces or (), x, v, m, t)
 
     def acceleration(self, t, x, v, m, free) -> Float[Array, "N d"]:
         """`f/m` (m/s²) `(N, d)`, zero where `free` `(N,)` is 0."""
@@ -169,7 +203,7 @@ class System(eqx.Module):
         field (an explicit one), pair and grid forces with their faster hand-organised reverse
         rules. `colliders=False` leaves the colliders' soft contact out (the hard and exact
         contact models handle them themselves)."""
-        reverse = isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and isinstance(solver, _EXPLICIT_SOLVERS)
+        reverse = isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and _explicit(solver)
         forces = self._all if colliders else self.forces
         return VectorField(tuple(f.specialize() for f in forces) or None, reverse)
 

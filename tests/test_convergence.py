@@ -8,8 +8,10 @@ import pytest
 
 from problems import CONVERGENCE_SOLVERS, measured_order
 
-# Kvaerno4 is left to the experiment (its Newton solves make it the slowest to compile).
-SOLVERS = [(name, solver, order, dt0) for name, solver, order, dt0 in CONVERGENCE_SOLVERS if name != "diffrax.Kvaerno4"]
+# Kvaerno4 and the Newton-iterated implicit midpoint rule are left to the experiment (their
+# Newton solves make them the slowest to compile).
+_EXPERIMENT_ONLY = ("diffrax.Kvaerno4", "jp.ImplicitMidpoint(newton=True)")
+SOLVERS = [(name, solver, order, dt0) for name, solver, order, dt0 in CONVERGENCE_SOLVERS if name not in _EXPERIMENT_ONLY]
 
 
 @pytest.mark.parametrize("name, solver, order, dt0", SOLVERS, ids=[name for name, *_ in SOLVERS])

@@ -55,7 +55,7 @@ def _case(path, failure):
     if path == "exact" and failure == "non-finite state":
         # Events see the blow-up first: the root find of an impact time on an exploding state
         # fails (diffrax's nonlinear_max_steps_reached), or the state becomes non-finite.
-        message = "non-finite|root finder did not converge|root finder diverged"
+        message = "non-finite|root finder .*did not converge|root finder diverged"
 
     def run(k, **extra):
         return jp.simulate(_system(k, capacity), jp.Particles(X), **kwargs, **extra)

@@ -10,12 +10,13 @@ of `jaxparticles._kernels`), never a hand-derived formula.
 import abc
 import functools
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int, Scalar
 
-from .. import _kernels
+from .. import _hessian, _kernels
 
 
 class AbstractForce(eqx.Module):
@@ -48,6 +49,14 @@ class AbstractForce(eqx.Module):
         -> (N, d)` of its own (a kernel of `jaxparticles._kernels`; `reverse_mode`: it may carry
         a reverse-only rule), or `None` (the default) for [`jaxparticles.System`][] to derive it
         with the other forces from their summed energies."""
+        return None
+
+    def hessian(self, x: Float[Array, "N d"], v: Float[Array, "N d"], t: Scalar):
+        """This force's part of the linearisation an implicit step solves with (an
+        `AbstractHessian` of `jaxparticles._hessian`: symmetric positive semi-definite products
+        with its stiffness and damping), or `None` (the default) for
+        [`jaxparticles.System`][] to take the exact Hessians of its energies together with the
+        other forces'. Pair and grid interactions return their per-pair blocks, projected."""
         return None
 
 
@@ -109,6 +118,10 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     """
 
     pairs: eqx.AbstractVar[Int[Array, "S 2"]]
+    # True when each pair's energy is a function of |l| alone and its dissipation damps along
+    # l only (springs, soft spheres): the implicit solvers then project each pair's Hessian in
+    # closed form instead of by an eigendecomposition.
+    radial: ClassVar[bool] = False
 
     @abc.abstractmethod
     def pair_energy(self, l: Float[Array, "S d"], t: Scalar) -> Float[Array, " S"]:
@@ -131,6 +144,9 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
 
     def force_kernel(self):
         return functools.partial(_kernels.pair_force, self)
+
+    def hessian(self, x, v, t):
+        return _hessian.PairHessian.build(self, x, v, t)
 
     def potential_energy(self, x, m, t):
         del m
@@ -156,6 +172,7 @@ class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
 
     shape: eqx.AbstractVar[tuple[int, ...]]
     offsets: eqx.AbstractVar[tuple[tuple[int, ...], ...]]
+    radial: ClassVar[bool] = False  # as for `AbstractPairInteraction`
 
     @abc.abstractmethod
     def pair_energy(self, k: int, l: Float[Array, "d *region"], t: Scalar) -> Float[Array, "*region"]:
@@ -177,6 +194,9 @@ class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
 
     def force_kernel(self):
         return functools.partial(_kernels.grid_force, self)
+
+    def hessian(self, x, v, t):
+        return _hessian.GridHessian.build(self, x, v, t)
 
     def potential_energy(self, x, m, t):
         del m

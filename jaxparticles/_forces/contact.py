@@ -1,5 +1,7 @@
 """Particle–particle contact: soft spheres over a neighbour list."""
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
@@ -31,6 +33,8 @@ class SoftSpheres(AbstractPairInteraction):
         ($u = l/|l|$) while the pair overlaps, from the dissipation
         $\delta = \tfrac c2 (\dot l\cdot u)^2$. Default 0 (elastic).
     """
+
+    radial: ClassVar[bool] = True
 
     neighbors: NeighborList
     radius: Float[Array, ""]

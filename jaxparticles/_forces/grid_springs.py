@@ -1,5 +1,7 @@
 """Damped springs on a regular grid: the grid-stencil path (shifted slices, no gather or scatter)."""
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -40,6 +42,8 @@ class GridSprings(AbstractGridInteraction):
     - `rest_length`: $r$ (m), `>= 0`, as `stiffness`. Default 0. See
         [`jaxparticles.GridSprings.from_positions`][] for springs at rest.
     """
+
+    radial: ClassVar[bool] = True
 
     shape: tuple[int, ...] = eqx.field(static=True)
     offsets: tuple[tuple[int, ...], ...] = eqx.field(static=True)

@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 from jaxtyping import Array, Float, Int
 
 from .._numerics import safe_norm
@@ -32,6 +34,8 @@ class Springs(AbstractPairInteraction):
     (`eqx.tree_at`) leaves stale tables, which `check` (run by `simulate` and `System.force`)
     reports as a `ValueError`.
     """
+
+    radial: ClassVar[bool] = True
 
     pairs: Int[Array, "S 2"]
     stiffness: Float[Array, "*S"]

@@ -17,6 +17,9 @@ class AbstractPartitionedSolver(diffrax.AbstractSolver):
 
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+    # Whether a step differentiates the vector field (`jax.jvp`): then the forces must not carry
+    # their reverse-only rules (see `jaxparticles.System.prepare`).
+    implicit: ClassVar[bool] = False
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)

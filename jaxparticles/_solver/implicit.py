@@ -1,0 +1,237 @@
+r"""Implicit steps for stiff particle systems: backward Euler and the implicit midpoint rule,
+matrix-free, with exact gradients.
+
+Both are the θ-method on $y = (x, v)$: with $\Delta v = v_{n+1} - v_n$,
+$v_\theta = v_n + \theta\,\Delta v$ and $x_\theta = x_n + \theta h\, v_\theta$,
+
+$$M\,\Delta v = h\, f(x_\theta, v_\theta, t_n + \theta h), \qquad x_{n+1} = x_n + h\, v_\theta,$$
+
+$\theta = 1$ backward Euler, $\theta = 1/2$ the implicit midpoint rule. Linearising $f$ at
+$(x_n, v_n)$ gives one linear solve (Baraff & Witkin, *Large Steps in Cloth Simulation*, 1998,
+eq. 16 for $\theta = 1$):
+
+$$\big(M + \theta h\, \tilde D + \theta^2 h^2\, \tilde K\big)\,\Delta v
+    = h\, f_n - \theta h^2\, \tilde K\, v_n,$$
+
+with $\tilde K \approx \partial^2 U/\partial x^2$ and $\tilde D \approx \partial^2 D/\partial v^2$
+the system's linearisation (`System.prepare(...).linearise`: Hessian-vector products of the
+declared energies, each pair's block projected to positive semi-definite). The matrix is then
+symmetric positive definite and is solved by conjugate gradients (`lineax.CG`) with a Jacobi
+preconditioner, never formed. Pinned particles get $\Delta v = 0$ exactly: the system is solved
+on the free particles only (the identity on the pinned ones — Baraff–Witkin's filter).
+
+With `newton=True` the nonlinear equations are solved instead, by Newton's method
+(`optimistix.Newton`, exact Jacobian by `jax.linearize`, `lineax.GMRES`), started from the
+linearised step: the exact θ-method.
+
+Gradients flow through both solves by implicit differentiation (lineax's and optimistix's
+rules), never through the iterations. A solve that does not converge is a failed step
+(`diffrax.RESULTS.nonlinear_max_steps_reached`, raised or returned by `simulate` like every
+failure), never a silently wrong step.
+"""
+
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from .base import AbstractPartitionedSolver
+
+
+class AbstractImplicitSolver(AbstractPartitionedSolver):
+    r"""The θ-method for particle systems: one linearised solve a step (default), or Newton's
+    method to a tolerance (`newton=True`). See `jaxparticles._solver.implicit`.
+
+    Needs a jaxparticles vector field: use it through [`jaxparticles.simulate`][], or in
+    `diffrax.diffeqsolve` with `diffrax.ODETerm(system.prepare(solver))` and
+    `args=(p.m, p.free)`.
+    """
+
+    theta: ClassVar[float]
+    default_iterations: ClassVar[int]
+    implicit: ClassVar[bool] = True
+
+    rtol: float | None = None
+    atol: float | None = None
+    max_cg_steps: int = 1000
+    iterations: int | None = None  # None: the method's own default (`default_iterations`)
+    newton: bool = False
+    newton_rtol: float | None = None
+    newton_atol: float | None = None
+    max_newton_steps: int = 16
+
+    def __check_init__(self):
+        for name in ("rtol", "atol", "newton_rtol", "newton_atol"):
+            value = getattr(self, name)
+            if value is not None and isinstance(value, (int, float)) and not value > 0:
+                raise ValueError(f"{type(self).__name__}.{name}: expected a tolerance > 0, got {value!r}")
+        for name in ("max_cg_steps", "max_newton_steps", "iterations"):
+            value = getattr(self, name)
+            if name == "iterations" and value is None:
+                continue
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{type(self).__name__}.{name}: expected a positive integer, got {value!r}")
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def _tolerances(self, dtype):
+        """`(rtol, atol, newton_rtol, newton_atol)`, defaults from the precision: sqrt(eps)
+        (3.5e-4 in float32, 1.5e-8 in float64), Newton's `atol` 1e-3 of that (m/s)."""
+        tol = float(np.sqrt(np.finfo(dtype).eps))
+        pick = lambda value, default: default if value is None else value
+        return (pick(self.rtol, tol), pick(self.atol, pick(self.rtol, tol)), pick(self.newton_rtol, tol),
+                pick(self.newton_atol, 1e-3 * tol))
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        field = _vector_field(terms, self)
+        x0, v0 = y0
+        m, free = args
+        h = t1 - t0
+        theta = self.theta
+        t = t0 + theta * h
+        mask = jnp.asarray(free, x0.dtype)[:, None]
+        mass = m[:, None]
+        dv, result = self._linearised(field, x0, v0, m, mask, mass, h, t)
+        if self.newton:
+            dv, newton_result = self._newton(field, x0, v0, m, mask, h, t, dv)
+            result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
+        v1 = v0 + dv
+        x1 = x0 + h * (v0 + theta * dv)
+        y1 = (x1, v1)
+        return y1, None, dict(y0=y0, y1=y1), None, result
+
+    def _linearised(self, field, x0, v0, m, mask, mass, h, t):
+        theta = self.theta
+        alpha, beta = theta * h, (theta * h) ** 2
+        f0 = field.force(x0, v0, m, t)
+        lin = field.linearise(x0, v0, m, t)
+
+        def matrix(z):  # on the free particles; the identity on the pinned ones
+            zf = z * mask
+            az = mass * zf + alpha * lin.damping_mv(zf) + beta * lin.stiffness_mv(zf)
+            return az * mask + z * (1 - mask)
+
+        # The Jacobi preconditioner changes the iterations, not the solution: no derivative.
+        diagonal = jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, x0)) * mask + (1 - mask))
+        operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0),
+                                             tags=(lx.symmetric_tag, lx.positive_semidefinite_tag))
+        preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(1.0 / diagonal),
+                                                 (lx.symmetric_tag, lx.positive_semidefinite_tag))
+        rtol, atol, _, _ = self._tolerances(f0.dtype)
+        cg = lx.CG(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
+
+        def solve(rhs):
+            # Scaled to a largest entry of 1, so that the tolerances are relative (a mean of
+            # squares would underflow near equilibrium). The solution does not depend on the
+            # scale: no derivative flows through it.
+            scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs)))
+            scale = jnp.where(scale > 0, scale, 1.0)
+            sol = lx.linear_solve(operator, rhs / scale, cg, options={"preconditioner": preconditioner}, throw=False)
+            return sol.value * scale * mask, sol.result != lx.RESULTS.successful
+
+        # Baraff–Witkin's linearised step, then simplified-Newton corrections with the same matrix.
+        dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
+        iterations = self.default_iterations if self.iterations is None else self.iterations
+        for _ in range(iterations - 1):
+            vt = v0 + theta * dv
+            residual = mass * dv - h * field.force(x0 + theta * h * vt, vt, m, t)
+            delta, failed_now = solve(-residual * mask)
+            dv, failed = dv + delta, failed | failed_now
+        return dv, _failed_if(failed)
+
+    def _newton(self, field, x0, v0, m, mask, h, t, guess):
+        theta = self.theta
+
+        def residual(dv, args):  # (m/s): Δv - h f/m on the free particles, Δv on the pinned
+            field, x0, v0, m, mask, h, t = args
+            vt = v0 + theta * dv
+            f = field.force(x0 + theta * h * vt, vt, m, t)
+            return mask * (dv - h * f / m[:, None]) + (1 - mask) * dv
+
+        _, _, rtol, atol = self._tolerances(x0.dtype)
+        gmres = lx.GMRES(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        newton = optx.Newton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=gmres)
+        sol = optx.root_find(residual, newton, jax.lax.stop_gradient(guess), args=(field, x0, v0, m, mask, h, t),
+                             max_steps=self.max_newton_steps, throw=False,
+                             adjoint=optx.ImplicitAdjoint(linear_solver=gmres))
+        return sol.value * mask, _failed_if(sol.result != optx.RESULTS.successful)
+
+
+def _failed_if(failed) -> diffrax.RESULTS:
+    # One code for an implicit step whose linear or nonlinear solve did not converge (lineax's
+    # own `max_steps_reached` would read as the solve's whole step budget).
+    return diffrax.RESULTS.where(failed, diffrax.RESULTS.nonlinear_max_steps_reached, diffrax.RESULTS.successful)
+
+
+def _vector_field(terms, solver):
+    from .._system import System, VectorField
+
+    term = terms
+    while hasattr(term, "term"):  # diffrax's wrappers (WrapTerm, ...) hold the user's term
+        term = term.term
+    vf = getattr(term, "vector_field", None)
+    if isinstance(vf, VectorField):
+        return vf
+    if isinstance(getattr(vf, "__self__", None), System):  # diffrax.ODETerm(system.vector_field)
+        return vf.__self__.prepare(solver)
+    raise ValueError(
+        f"{type(solver).__name__}: needs a jaxparticles vector field (it linearises the system's "
+        "energies), got a term whose vector field is "
+        f"{type(vf).__name__}; use jaxparticles.simulate, or diffrax.ODETerm(system.prepare(solver))")
+
+
+class ImplicitEuler(AbstractImplicitSolver):
+    r"""Backward Euler for particle systems, Baraff–Witkin's large steps: stable at any step for
+    stiff springs and contact, first order, with numerical damping that grows with `h` (a
+    spring's oscillation of frequency $\omega$ loses a fraction $\approx \omega^2 h^2/2$ of its
+    amplitude per step when $\omega h \ll 1$; all of it when $\omega h \gg 1$).
+
+    By default one linear solve a step (the linearised step, eq. 16 of Baraff & Witkin 1998);
+    `newton=True` iterates to the exact backward-Euler step. See
+    `jaxparticles._solver.implicit` for the equations.
+
+    **Arguments** (all optional):
+
+    - `rtol`, `atol`: conjugate-gradient tolerances on the root-mean-square residual, relative
+        to the step's right-hand side (scaled to a largest entry of 1). Default `sqrt(eps)` of
+        the dtype: `3.5e-4` in float32 (tighter stagnates in float32 rounding), `1.5e-8` in
+        float64.
+    - `max_cg_steps`: conjugate-gradient iterations a step before the step fails. Default 1000.
+    - `newton`: iterate to the exact implicit step. Default `False`.
+    - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$.
+        Defaults `sqrt(eps)` and `1e-3 sqrt(eps)` m/s.
+    - `max_newton_steps`: Newton iterations before the step fails. Default 16.
+    """
+
+    theta: ClassVar[float] = 1.0
+    default_iterations: ClassVar[int] = 1
+
+    def order(self, terms):
+        return 1
+
+
+class ImplicitMidpoint(AbstractImplicitSolver):
+    r"""The implicit midpoint rule for particle systems: stable at any step, second order, and
+    symplectic — no numerical damping, so a fitted damping coefficient is the system's own.
+    Stiff modes it cannot resolve ($\omega h \gg 1$) are kept, not damped: they oscillate at a
+    wrong (aliased) frequency with their amplitude.
+
+    The default linearised step is the one-stage Rosenbrock method with $\gamma = 1/2$: second
+    order where the linearisation is the exact Jacobian (no projected pair, no direct force,
+    no position-dependent dissipation), first order otherwise. `newton=True` solves the
+    nonlinear equations: the implicit midpoint rule itself, second order always. Arguments as
+    for [`jaxparticles.ImplicitEuler`][].
+    """
+
+    theta: ClassVar[float] = 0.5
+    default_iterations: ClassVar[int] = 2
+
+    def order(self, terms):
+        return 2

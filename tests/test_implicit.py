@@ -1,0 +1,276 @@
+"""The implicit solvers (`ImplicitEuler`, `ImplicitMidpoint`): the definiteness fix, static
+equilibria against an independent minimiser, stability where explicit steps blow up, contact at
+large steps, exact gradients against finite differences, and failures reported as failures.
+(Their convergence orders are measured with the other solvers' in test_convergence.py.)"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+import jaxparticles as jp
+from jaxparticles._hessian import psd_part
+
+# Tolerances far below what the finite differences resolve.
+TIGHT = dict(rtol=1e-13, atol=1e-13, newton_rtol=1e-10, newton_atol=1e-11, max_cg_steps=2000)
+
+
+class _Anisotropic(jp.AbstractPairInteraction):
+    """A pair energy that is not a function of |l| alone: k/2 (l·a)² + k/4 |l|⁴ - k/2 |l|²."""
+
+    pairs: jax.Array
+    k: jax.Array
+
+    def check(self, x):
+        return x
+
+    def pair_energy(self, l, t):
+        a = jnp.asarray([1.0, 0.3, -0.2])[: l.shape[-1]]
+        sq = jnp.sum(l * l, axis=-1)
+        return self.k * (0.5 * (l @ a) ** 2 + 0.25 * sq**2 - 0.5 * sq)
+
+
+def _projected_dense(energy_of_l, ls):
+    """Per-pair Hessians of `energy_of_l` by `jax.hessian`, each projected with numpy's eigh."""
+    out = []
+    for l in np.asarray(ls):
+        B = np.asarray(jax.hessian(energy_of_l)(jnp.asarray(l)))
+        w, V = np.linalg.eigh(0.5 * (B + B.T))
+        out.append((V * np.maximum(w, 0)) @ V.T)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["springs", "anisotropic"])
+def test_linearised_stiffness_is_each_pairs_hessian_projected_to_its_positive_part(x64, kind):
+    # Springs (radial: the closed-form projection) and a non-radial pair energy (the
+    # eigendecomposition): the linearisation's product equals the sum over pairs of each pair's
+    # own Hessian, projected with numpy, scattered into a dense matrix.
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(5, 3)))
+    pairs = jnp.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 4], [1, 3]])
+    ls = x[pairs[:, 0]] - x[pairs[:, 1]]
+    if kind == "springs":
+        # half the springs stretched, half compressed (rest lengths about the pair distances)
+        rest = jnp.linalg.norm(ls, axis=1) * jnp.array([0.7, 1.4, 0.5, 1.2, 0.9, 2.0])
+        force = jp.Springs(pairs, 3.0, 0.0, rest)
+        energies = [lambda l, r=r: 0.5 * 3.0 * (jnp.linalg.norm(l) - r) ** 2 for r in rest]
+    else:
+        x = 0.3 * x  # |l| < 1: the quartic energy is concave across and along some pairs
+        ls = 0.3 * ls
+        force = _Anisotropic(pairs, jnp.asarray(2.0))
+        energies = [lambda l: force.pair_energy(l[None], 0.0)[0]] * len(pairs)
+    blocks = [_projected_dense(e, l[None])[0] for e, l in zip(energies, ls)]
+    dense = np.zeros((15, 15))
+    for (i, j), B in zip(np.asarray(pairs), blocks):
+        for a, b, sign in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
+            dense[3 * a:3 * a + 3, 3 * b:3 * b + 3] += sign * B
+    lin = jp.System([force]).prepare(jp.ImplicitEuler()).linearise(x, jnp.zeros_like(x), jnp.ones(5), 0.0)
+    probe = jnp.asarray(rng.normal(size=(5, 3)))
+    np.testing.assert_allclose(lin.stiffness_mv(probe).ravel(), dense @ np.asarray(probe).ravel(), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(lin.diagonal(0.0, 1.0, x).ravel(), np.diag(dense), rtol=1e-10, atol=1e-12)
+    # The fix changed something (some pair is indefinite), and the result is positive semi-definite.
+    exact = np.asarray(jax.hessian(lambda y: force.potential_energy(y, None, 0.0))(x)).reshape(15, 15)
+    assert np.linalg.eigvalsh(exact).min() < -1e-3
+    assert np.linalg.eigvalsh(dense).min() > -1e-10
+
+
+def test_positive_part_has_finite_derivatives_at_repeated_eigenvalues(x64):
+    # A spring's Hessian in 3-d has two equal transverse eigenvalues; eigh's own derivative is
+    # NaN there. The Daleckii–Krein derivative is finite and matches central differences.
+    u = jnp.array([1.0, 2.0, 2.0]) / 3.0
+    for across in (-0.5, 0.0, 0.7):
+        B = 2.0 * jnp.outer(u, u) + across * (jnp.eye(3) - jnp.outer(u, u))
+        dB = jnp.asarray(np.random.default_rng(1).normal(size=(3, 3)))
+        dB = dB + dB.T
+        _, tangent = jax.jvp(psd_part, (B,), (dB,))
+        assert np.all(np.isfinite(tangent))
+        if across != 0.0:  # away from the kink of max(λ, 0)
+            e = 1e-6
+            fd = (psd_part(B + e * dB) - psd_part(B - e * dB)) / (2 * e)
+            np.testing.assert_allclose(tangent, fd, rtol=1e-6, atol=1e-8)
+
+
+def _hanging_chain():
+    p, system = jp.scenes.rope(n=6, length=1.0, mass=0.6, stiffness=400.0, damping=2.0, pin_ends=True)
+    return p, system
+
+
+def _minimum_energy(system, p):
+    """The free particles' positions that minimise the total potential energy, by scipy's BFGS."""
+    free = ~np.asarray(p.pinned)
+    x0 = np.asarray(p.x)
+
+    def full(z):
+        return jnp.asarray(x0).at[free].set(z.reshape(-1, x0.shape[1]))
+
+    U = jax.jit(lambda z: system.potential_energy(jp.Particles(full(z), m=p.m, pinned=p.pinned)))
+    dU = jax.jit(jax.grad(lambda z: system.potential_energy(jp.Particles(full(z), m=p.m, pinned=p.pinned))))
+    start = x0[free] - 0.01 * np.eye(x0.shape[1])[-1]  # lowered a little
+    d2U = jax.jit(jax.hessian(lambda z: system.potential_energy(jp.Particles(full(z), m=p.m, pinned=p.pinned))))
+    res = minimize(lambda z: float(U(jnp.asarray(z))), start.ravel(), jac=lambda z: np.asarray(dU(jnp.asarray(z))),
+                   hess=lambda z: np.asarray(d2U(jnp.asarray(z))), method="trust-exact", options=dict(gtol=1e-11))
+    assert np.max(np.abs(res.jac)) < 1e-7  # (N: the softest mode, about 1 N/m, is then within 1e-7 m)
+    return np.asarray(full(jnp.asarray(res.x)))
+
+
+@pytest.mark.parametrize("scene", ["chain", "cloth"])
+def test_large_damped_steps_settle_at_the_minimum_of_the_total_energy(x64, scene):
+    # Backward Euler at steps far beyond the explicit limit settles where scipy's minimiser of
+    # the total potential energy (an independent formulation: no dynamics) finds the minimum.
+    if scene == "chain":
+        p, system = _hanging_chain()
+    else:
+        # Hung from its whole top row, without shear springs: no spring is compressed, so the
+        # cloth's plane is a minimum. (From two corners, or with the shear springs pulling the
+        # columns together, the compressed rows buckle out of the plane: the in-plane
+        # equilibrium the symmetric motion reaches is then a saddle of the energy.)
+        p, system = jp.scenes.cloth(4, 4, mass=0.2, stiffness=2e3, damping=2.0, shear=False)
+        p = jp.Particles(p.x, p.v, p.m, pinned=[0, 1, 2, 3])
+    traj = jp.simulate(system, p, t1=40.0, dt=0.05, solver=jp.ImplicitEuler())
+    np.testing.assert_allclose(traj.x[-1], _minimum_energy(system, p), atol=1e-6)
+    pinned = np.asarray(p.pinned)
+    np.testing.assert_array_equal(traj.x[-1][pinned], p.x[pinned])  # pins exactly put
+
+
+def test_stiff_cloth_at_sixty_hertz_stays_bounded_where_symplectic_euler_blows_up():
+    # k = 1e6 N/m on 1/64 kg particles: the explicit limit 2 sqrt(m/k) is 2.5e-4 s, 1/60 s is 67x it.
+    p, system = jp.scenes.cloth(8, 8, mass=1.0, stiffness=1e6, damping=1.0)
+    implicit = jp.simulate(system, p, t1=10.0, dt=1 / 60, solver=jp.ImplicitEuler(), saveat=jnp.linspace(0, 10, 21))
+    assert np.all(np.isfinite(implicit.x))
+    # Bounded: the cloth (1 m wide) never leaves a box of twice its size around its pins, and
+    # hangs with its springs stretched by under 0.1 % (the static stretch of m g / k).
+    assert np.max(np.abs(implicit.x)) < 2.0
+    springs = system.forces[1]
+    l = jnp.linalg.norm(implicit.x[-1][springs.pairs[:, 0]] - implicit.x[-1][springs.pairs[:, 1]], axis=1)
+    assert np.max(np.abs(l / springs.rest_length - 1)) < 1e-3
+    explicit = jp.simulate(system, p, t1=10.0, dt=1 / 60, throw=False)
+    assert explicit.result != diffrax.RESULTS.successful or not np.all(np.isfinite(explicit.x))
+
+
+def test_a_resting_particle_sinks_the_static_depth_of_a_stiff_plane_at_large_steps():
+    # A particle on a plane of stiffness k rests at the depth m g / k (soft contact, closed form);
+    # ω h = sqrt(k/m) h = 53 at 60 Hz, where explicit steps diverge. The contact stiffness is in
+    # the implicit step's matrix. (Not for the implicit midpoint rule: it keeps the unresolved
+    # contact oscillation undamped, as it keeps every mode.)
+    m, k = 0.01, 1e5
+    plane = jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]), stiffness=k, damping=1.0)
+    system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -9.81]))], colliders=[plane])
+    p = jp.Particles(jnp.array([[0.0, 0.0, 0.05]]), m=m)
+    traj = jp.simulate(system, p, t1=3.0, dt=1 / 60, solver=jp.ImplicitEuler())
+    np.testing.assert_allclose(traj.x[-1, 0, 2], -m * 9.81 / k, rtol=2e-2)
+
+
+def test_stiff_cloth_drapes_over_a_sphere_at_large_steps():
+    # A 10 x 10 cloth of k = 1e4 N/m falls onto a ball of stiffness 1e4 N/m with Coulomb friction,
+    # at 1/60 s a step (ω h = 24 for the contact of a 5 g particle).
+    p, system = jp.scenes.cloth(10, 10, size=1.0, mass=0.5, stiffness=1e4, damping=0.5)
+    x = jnp.stack([p.x[:, 0] - 0.5, -p.x[:, 2] - 0.5, jnp.full(100, 0.6)], axis=1)  # horizontal, above
+    p = jp.Particles(x, m=p.m)  # nothing pinned
+    ball = jp.Sphere(jnp.zeros(3), 0.3, stiffness=1e4, damping=1.0, mu=0.5)
+    system = jp.System(system.forces, colliders=[ball])
+    traj = jp.simulate(system, p, t1=5.0, dt=1 / 60, solver=jp.ImplicitEuler(), saveat=jnp.linspace(0, 5, 11))
+    assert np.all(np.isfinite(traj.x))
+    final = traj.x[-1]
+    d = np.linalg.norm(final, axis=1) - 0.3
+    # Draped: resting on the ball (the middle particles within 1 cm of its surface, none deeper
+    # than 1 cm into it), the rim hanging below the ball's top, and come to rest.
+    assert d.min() > -0.01
+    middle = np.argmin(np.linalg.norm(np.asarray(x[:, :2]), axis=1))
+    assert abs(d[middle]) < 0.01
+    assert final[:, 2].min() < 0.0 < 0.3 + 0.01 > final[:, 2].max()
+    assert np.max(np.abs(traj.v[-1])) < 0.05
+
+
+def _gradient_problem():
+    """A damped 3-d chain of 5 particles hanging at its static equilibrium (every spring
+    stretched by the weight below it), pinned at the top; its bottom particle is pushed. Its
+    springs stay stretched by at least 1 %, away from the definiteness fix's kink at the rest
+    length, where finite differences would straddle a change of slope. Steps of 0.05 s are 3.5x
+    the explicit limit 2/ω of its stiffest mode."""
+    n, m, k, r, g = 5, 0.4, 500.0, 0.25, 9.81
+    below = np.arange(n - 1, 0, -1)  # particles below spring i
+    z = -np.concatenate([[0.0], np.cumsum(r + below * m * g / k)])
+    pairs = np.stack([np.arange(n - 1), np.arange(1, n)], 1)
+    system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -g])), jp.Springs(pairs, k, 2.0, r), jp.Drag(0.1)])
+    return jp.Particles(np.stack([np.zeros(n), np.zeros(n), z], 1), m=m, pinned=[0]), system
+
+
+def _loss(params, solver, problem, adjoint=diffrax.RecursiveCheckpointAdjoint()):
+    p, system = problem
+    k, c, m, v0 = params
+    system = eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system, (k, c))
+    q = jp.Particles(p.x, p.v.at[-1].set(v0), m * jnp.ones(5), p.pinned)
+    traj = jp.simulate(system, q, t1=0.5, dt=0.05, solver=solver, saveat=jnp.array([0.25, 0.5]), adjoint=adjoint)
+    return jnp.sum(traj.x[:, :, :2] ** 2) + jnp.sum(traj.x[:, :, 2]) + jnp.sum(traj.v[-1, 3])
+
+
+@pytest.mark.parametrize("solver", [jp.ImplicitEuler(**TIGHT), jp.ImplicitMidpoint(**TIGHT), jp.ImplicitMidpoint(newton=True, **TIGHT)],
+                         ids=["euler", "midpoint", "midpoint-newton"])
+def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver):
+    # Stiffness, damping, mass and an initial velocity, through linear (and Newton) solves
+    # differentiated implicitly; two initial velocities batched with vmap, all under jit. Forward
+    # mode (diffrax.ForwardMode with jax.jacfwd) gives the same numbers.
+    problem = _gradient_problem()
+    v0s = jnp.array([[0.3, 0.2, 0.1], [-0.2, 0.0, 0.3]])
+    base = (jnp.array(500.0), jnp.array(2.0), jnp.array(0.4))
+    grads = jax.jit(jax.vmap(jax.grad(lambda k, c, m, v0: _loss((k, c, m, v0), solver, problem), argnums=(0, 1, 2, 3)),
+                             in_axes=(None, None, None, 0)))(*base, v0s)
+    for b, v0 in enumerate(v0s):
+        params = (*base, v0)
+        f = lambda params: float(_loss(params, solver, problem))
+
+        def difference(i, e):  # the fourth-order central difference along parameter i
+            at = lambda s: f(tuple(params[j] + s * e if j == i else params[j] for j in range(4)))
+            return (-at(2) + 8 * at(1) - 8 * at(-1) + at(-2)) / 12
+
+        for i, (name, e) in enumerate((("stiffness", 5.0), ("damping", 2e-2), ("mass", 4e-3))):
+            np.testing.assert_allclose(grads[i][b], difference(i, e) / e, rtol=1e-6, err_msg=name)
+        for a in range(3):
+            np.testing.assert_allclose(grads[3][b][a], difference(3, 1e-3 * jnp.eye(3)[a]) / 1e-3, rtol=1e-6, atol=1e-10)
+    forward = jax.jacfwd(lambda k: _loss((k, *base[1:], v0s[0]), solver, problem, diffrax.ForwardMode()))(base[0])
+    np.testing.assert_allclose(forward, grads[0][0], rtol=1e-8)
+
+
+def test_pinned_particles_stay_exactly_put_and_coincident_particles_stay_finite():
+    # Two particles start at the same point, joined by a zero-length spring, beside pins.
+    x = jnp.array([[0.0, 0.0], [0.5, 0.0], [0.5, 0.0], [1.0, 0.0]])
+    pairs = jnp.array([[0, 1], [1, 2], [2, 3]])
+    system = jp.System([jp.Gravity(jnp.array([0.0, -9.81])), jp.Springs(pairs, 1e5, 1.0, jnp.array([0.5, 0.0, 0.5]))])
+    p = jp.Particles(x, m=0.1, pinned=jnp.array([0, 3]))
+    loss = lambda k: jnp.sum(jp.simulate(system if k is None else eqx.tree_at(lambda s: s.forces[1].stiffness, system, k),
+                                         p, t1=0.5, dt=1 / 30, solver=jp.ImplicitEuler()).x[-1] ** 2)
+    traj = jp.simulate(system, p, t1=0.5, dt=1 / 30, solver=jp.ImplicitEuler(), saveat=jnp.linspace(0, 0.5, 6))
+    assert np.all(np.isfinite(traj.x))
+    np.testing.assert_array_equal(traj.x[:, 0], np.broadcast_to(x[0], (6, 2)))
+    np.testing.assert_array_equal(traj.x[:, 3], np.broadcast_to(x[3], (6, 2)))
+    assert np.isfinite(jax.grad(loss)(jnp.array(1e5)))
+
+
+def test_an_unconverged_solve_is_a_failure_raised_or_returned():
+    p, system = jp.scenes.cloth(6, 6, stiffness=1e5)
+    starved = jp.ImplicitEuler(max_cg_steps=2)
+    with pytest.raises(Exception, match="did not converge"):
+        jax.jit(lambda s: jp.simulate(s, p, t1=0.1, dt=1 / 60, solver=starved).x)(system).block_until_ready()
+    with pytest.raises(Exception, match="did not converge"):
+        jax.jit(jax.grad(lambda k: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.forces[1].stiffness, system, k), p, t1=0.1,
+                                                         dt=1 / 60, solver=starved).x)))(jnp.array(1e5)).block_until_ready()
+    traj = jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=starved, throw=False)
+    assert traj.result == diffrax.RESULTS.nonlinear_max_steps_reached
+    newton = jp.ImplicitEuler(newton=True, max_newton_steps=1, newton_rtol=1e-12, newton_atol=1e-12)
+    assert jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=newton, throw=False).result != diffrax.RESULTS.successful
+
+
+def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_settings_are_refused():
+    p, system = jp.scenes.rope(n=5, stiffness=1e4)
+    solver = jp.ImplicitMidpoint()
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(system.prepare(solver)), solver, 0.0, 0.5, 0.01, (p.x, p.v), (p.m, p.free))
+    traj = jp.simulate(system, p, t1=0.5, dt=0.01, solver=solver)
+    np.testing.assert_allclose(sol.ys[0][-1], traj.x[-1], rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="needs a jaxparticles vector field"):
+        diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, args: y), solver, 0.0, 0.1, 0.01, (p.x, p.v), (p.m, p.free))
+    for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            jp.ImplicitEuler(**bad)
