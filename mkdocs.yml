@@ -56,6 +56,7 @@ nav:
   - Guides:
       - State, forces and energies: guides/forces.md
       - Contact: guides/contact.md
+      - Solvers and stiffness: guides/solvers.md
       - Fitting: guides/fitting.md
       - Speed: guides/speed.md
       - Seeing and touching: guides/seeing.md
@@ -68,6 +69,7 @@ nav:
       - Long rollouts: experiments/long-rollouts.md
       - Gradient accuracy: experiments/gradient-accuracy.md
       - Identifiability: experiments/identifiability.md
+      - Fitting a stiff cloth: experiments/fit-stiff-cloth.md
       - Granular pile: experiments/granular-pile.md
       - Interactive frame rate: experiments/interactive-fps.md
   - Benchmarks: benchmarks.md

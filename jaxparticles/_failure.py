@@ -22,7 +22,7 @@ _HINTS = {
     "max_steps_reached": "the solver used its whole step budget (max_steps={max_steps}) before "
     "reaching t1. Pass a larger max_steps=, a larger dt, or looser tolerances for an adaptive solver.",
     "dt_min_reached": "the adaptive step size fell below the controller's dtmin: the system is too "
-    "stiff for this solver here. Use an implicit solver (diffrax.Kvaerno5()), a smaller stiffness, "
+    "stiff for this solver here. Use an implicit solver (jaxparticles.ImplicitEuler(), diffrax.Kvaerno5()), a smaller stiffness, "
     "or a lower dtmin.",
     "nonlinear_max_steps_reached": "an implicit solver's root finder (or its linear solve) did not converge. "
     "Use a smaller dt, or looser tolerances or a larger budget: for jaxparticles.ImplicitEuler/ImplicitMidpoint "
@@ -39,8 +39,8 @@ _DIFFRAX_CODES = ("max_steps_reached", "dt_min_reached", "nonlinear_max_steps_re
 NONFINITE_STATE = (  # (also diffrax's `nonfinite`)
     "the state became non-finite (NaN or inf) during the solve. The step is most likely too large "
     "for the stiffest spring or contact: explicit solvers need roughly dt < 2*sqrt(m/k) (and "
-    "dt < m/k_d for damping). Reduce dt, or use an implicit solver such as diffrax.Kvaerno5() with "
-    "an adaptive stepsize_controller."
+    "dt < m/k_d for damping). Reduce dt, or use an implicit solver: jaxparticles.ImplicitEuler() (large "
+    "fixed steps, matrix-free) or diffrax.Kvaerno5() with an adaptive stepsize_controller (small systems)."
 )
 LOST_PAIRS = (
     "contact pairs may have been lost: a neighbour list overflowed its capacities, or a particle "

@@ -3,6 +3,7 @@
     python -m jaxparticles.interactive                 # a hanging rope
     python -m jaxparticles.interactive --scene cloth   # a 32 x 32 cloth (1024 particles)
     python -m jaxparticles.interactive --scene cloud   # 1000 particles bouncing in a box
+    python -m jaxparticles.interactive --scene stiff-cloth   # k = 1e5 N/m, implicit steps of 1/60 s
 
 Press on a particle and drag: a [`jaxparticles.MouseSpring`][] pulls it toward the pointer;
 release to let go. Keys: space pauses, `r` resets, `g` toggles gravity. The frame rate is shown
@@ -30,13 +31,24 @@ from ._forces.gravity import Gravity
 from ._forces.mouse import MouseSpring
 from ._particles import Particles
 from ._simulate import simulate
+from ._solver.implicit import ImplicitEuler
 from ._system import System
 
-SCENES = ("rope", "cloth", "cloud")
+SCENES = ("rope", "cloth", "cloud", "stiff-cloth")
+# The scenes stepped by another solver than symplectic Euler (see `scene_solver`).
+_SOLVERS = {"stiff-cloth": ImplicitEuler}
+
+
+def scene_solver(name: str):
+    """The solver a scene is stepped with: `None` (symplectic Euler) for every scene but
+    "stiff-cloth", whose springs (k = 1e5 N/m on 1 g particles, an explicit limit of about
+    5e-5 s) are stepped by [`jaxparticles.ImplicitEuler`][] at 1/60 s, 300 times that."""
+    return _SOLVERS[name]() if name in _SOLVERS else None
 
 
 def scene(name: str):
-    """The interactive scenes: `(particles, system, dt)` for "rope", "cloth" or "cloud"."""
+    """The interactive scenes: `(particles, system, dt)` for "rope", "cloth", "cloud" or
+    "stiff-cloth" (step it with `scene_solver(name)`)."""
     if name == "rope":
         p, system = scenes.rope(n=30, length=1.5, mass=0.3, stiffness=2000.0, damping=0.5, drag=0.02)
         ground = Plane(jnp.array([0.0, -1.6]), jnp.array([0.0, 1.0]), stiffness=2e3, damping=5.0, friction=0.3)
@@ -46,6 +58,13 @@ def scene(name: str):
                                  drag=0.01, layout="grid")
         ground = Plane(jnp.array([0.0, 0.0, -1.3]), jnp.array([0.0, 0.0, 1.0]), stiffness=1e3, damping=2.0)
         return p, System(system.forces, colliders=[ground]), 1e-3
+    if name == "stiff-cloth":
+        # Hung from the middle of its top edge: nearly inextensible, it swings as a sheet.
+        p, system = scenes.cloth(nx=31, ny=31, size=1.0, mass=1.0, stiffness=1e5, damping=0.05, shear=True,
+                                 layout="grid")
+        p = Particles(p.x, p.v, p.m, pinned=[15])
+        ground = Plane(jnp.array([0.0, 0.0, -1.3]), jnp.array([0.0, 0.0, 1.0]), stiffness=1e4, damping=2.0)
+        return p, System(system.forces, colliders=[ground]), 1 / 60
     if name == "cloud":
         p, system = scenes.cloud(n=1000, radius=0.4, mass=1.0, center=(0.0, 0.3), speed=2.0, dim=2)
         box = Box(jnp.array([0.0, 0.0]), jnp.array([1.0, 1.0]), inside=True, stiffness=2e3, damping=0.5)
@@ -57,14 +76,14 @@ TRACES = [0]  # how often the frame step has been traced (compiled): once per sc
 
 
 @eqx.filter_jit
-def _advance(system, mouse, gravity_on, particles, steps_dt):
-    """`steps_dt = (steps, dt)` is static; everything else is dynamic: one compilation serves
-    every frame, drag, release and gravity toggle."""
+def _advance(system, mouse, gravity_on, particles, steps_dt, solver):
+    """`steps_dt = (steps, dt)` and the solver are static; everything else is dynamic: one
+    compilation serves every frame, drag, release and gravity toggle."""
     TRACES[0] += 1
     steps, dt = steps_dt
     forces = tuple(eqx.tree_at(lambda g: g.g, f, f.g * gravity_on) if isinstance(f, Gravity) else f for f in system.forces)
     live = System(forces + (mouse,), system.colliders)
-    traj = simulate(live, particles, t1=steps * dt, dt=dt)
+    traj = simulate(live, particles, t1=steps * dt, dt=dt, solver=solver)
     return traj.x[-1], traj.v[-1]
 
 
@@ -79,18 +98,23 @@ class InteractiveSimulation:
         time when the machine keeps up). Default 30.
     - `mouse_stiffness`, `mouse_damping`: the mouse spring's $k_s$ (N/m) and $k_d$ (N·s/m);
         default: as stiff as the explicit step allows with margin, for the mean particle mass
-        `m`: `k_s = 0.5 m/dt²` (`ω dt ≈ 0.7`), `k_d = 0.2 m/dt`.
+        `m`: `k_s = 0.5 m/dt²` (`ω dt ≈ 0.7`), `k_d = 0.2 m/dt`; with an implicit `solver`,
+        100 N/m per kg of the scene's total mass `M`, `k_d = 2 sqrt(k_s m)`.
     - `axes`: which two coordinates are shown, default `(0, d - 1)` (x–y in 2-D, x–z in 3-D:
         "down" is the last axis); in 3-D the hidden coordinate of the anchor follows the particle.
     - `figure`: an existing figure to draw into (default: a new one).
     - `max_lines`: at most this many springs are drawn, the first ones (for the scenes' cloth,
         the structural springs): drawing is what limits the frame rate. Default 2000.
+    - `solver`: the solver of every frame's `jp.simulate`; default `None` (symplectic Euler).
+        An implicit one ([`jaxparticles.ImplicitEuler`][]) takes steps far beyond the explicit
+        limit; the mouse spring is then in its linearisation too.
 
     Methods `press`, `move`, `release` take data coordinates (the same as the mouse events);
     `advance()` runs one frame; `reset()`, `toggle_gravity()`, `toggle_pause()` are the keys.
     """
 
-    def __init__(self, particles, system, dt=1e-3, fps=30, mouse_stiffness=None, mouse_damping=None, axes=None, figure=None, max_lines=2000):
+    def __init__(self, particles, system, dt=1e-3, fps=30, mouse_stiffness=None, mouse_damping=None, axes=None, figure=None, max_lines=2000,
+                 solver=None):
         import matplotlib.pyplot as plt
 
         from . import viz
@@ -99,14 +123,21 @@ class InteractiveSimulation:
             plt.rcParams[keymap] = [k for k in plt.rcParams[keymap] if k != key]
         self.initial = particles
         self.particles = particles
+        self.solver = solver
         self.system = system
         self.dim = particles.x.shape[1]
         self.axes_shown = tuple(axes) if axes is not None else (0, self.dim - 1)
         self.steps = max(1, int(round(1.0 / (fps * dt))))
         self.dt = float(dt)
         m = float(np.mean(np.asarray(particles.m)))
-        self.mouse = MouseSpring(self.dim, 0.5 * m / dt**2 if mouse_stiffness is None else mouse_stiffness,
-                                 0.2 * m / dt if mouse_damping is None else mouse_damping)
+        if getattr(solver, "implicit", False):
+            # No stability limit: strong enough to swing the whole scene (100 N/m per kg).
+            k_s = 100.0 * float(np.sum(np.asarray(particles.m)))
+            k_d = 2.0 * np.sqrt(k_s * m)
+        else:
+            k_s, k_d = 0.5 * m / dt**2, 0.2 * m / dt
+        self.mouse = MouseSpring(self.dim, k_s if mouse_stiffness is None else mouse_stiffness,
+                                 k_d if mouse_damping is None else mouse_damping)
         self.gravity_on = jnp.asarray(1.0, particles.x.dtype)
         self.paused = False
         self.grabbed: int | None = None
@@ -219,7 +250,7 @@ class InteractiveSimulation:
         """One frame: `1/fps` s of simulation (unless paused), then the drawing is updated."""
         start = time.perf_counter()
         if not self.paused:
-            x, v = _advance(self.system, self.mouse, self.gravity_on, self.particles, (self.steps, self.dt))
+            x, v = _advance(self.system, self.mouse, self.gravity_on, self.particles, (self.steps, self.dt), self.solver)
             self.particles = Particles(x, v, self.particles.m, self.particles.pinned)
         self._draw()
         self.frame_times.append(time.perf_counter() - start)
@@ -297,7 +328,7 @@ def main(argv=None):
 
         matplotlib.use("Agg")
     p, system, dt = scene(args.scene)
-    sim = InteractiveSimulation(p, system, dt=dt, fps=args.fps)
+    sim = InteractiveSimulation(p, system, dt=dt, fps=args.fps, solver=scene_solver(args.scene))
     if args.frames:
         for _ in range(args.frames):
             sim.frame()

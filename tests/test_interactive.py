@@ -98,13 +98,13 @@ def test_keys_pause_reset_and_toggle_gravity(rope_window):
     assert int(shown.group(2)) == sim.initial.n
 
 
-@pytest.mark.parametrize("name", ["cloth", "cloud"])
+@pytest.mark.parametrize("name", ["cloth", "cloud", "stiff-cloth"])
 def test_the_other_scenes_run_and_can_be_dragged(name):
     p, system, dt = interactive.scene(name)
-    sim = interactive.InteractiveSimulation(p, system, dt=dt)
+    sim = interactive.InteractiveSimulation(p, system, dt=dt, solver=interactive.scene_solver(name))
     sim.frame()
     i = int(np.argmax(np.asarray(p.x)[:, -1]))  # the top particle (a free one for the cloud)
-    if name == "cloth":
+    if name in ("cloth", "stiff-cloth"):
         i = p.n - 1  # the bottom corner, free
     start = np.asarray(sim.particles.x[i])[list(sim.axes_shown)]
     assert sim.press(*start) is not None

@@ -120,9 +120,15 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
         # The Jacobi preconditioner changes the iterations, not the solution: no derivative.
         diagonal = jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, x0)) * mask + (1 - mask))
+        # Scaled by max(diag) / (a lower bound of the matrix's eigenvalues: the smallest free mass,
+        # or 1 on pinned rows). Conjugate gradients are invariant to a constant factor of the
+        # preconditioner; lineax's breakdown test is not (it compares p·Ap with r·Pr against
+        # 100 n eps, which a well-posed but stiff system's smooth modes fall below).
+        lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
+        boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
         operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0),
                                              tags=(lx.symmetric_tag, lx.positive_semidefinite_tag))
-        preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(1.0 / diagonal),
+        preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal),
                                                  (lx.symmetric_tag, lx.positive_semidefinite_tag))
         rtol, atol, _, _ = self._tolerances(f0.dtype)
         cg = lx.CG(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
