@@ -27,11 +27,11 @@ def main():
     args = ap.parse_args()
 
     rows = []
-    print(f"{'solver':<24}{'theory':>7}{'measured':>10}   errors (max |x|, |v| at t = 1 s) for dt = dt0 / 2^k")
+    print(f"{'solver':<33}{'theory':>7}{'measured':>10}   errors (max |x|, |v| at t = 1 s) for dt = dt0 / 2^k")
     for name, solver, order, dt0 in CONVERGENCE_SOLVERS:
         slope, dts, errs = measured_order(solver, dt0, levels=args.levels)
         rows.append((name, order, slope, dts, errs))
-        print(f"{name:<24}{order:>7}{slope:>10.3f}   " + " ".join(f"{e:.1e}" for e in errs))
+        print(f"{name:<33}{order:>7}{slope:>10.3f}   " + " ".join(f"{e:.1e}" for e in errs))
     plot(rows, args.out)
 
 
