@@ -127,8 +127,8 @@ def stiffness_blocks(energy, l, radial: bool) -> _Blocks:
     `psd_part`."""
     if radial:
         u = safe_unit(l)
-        gradient = jax.grad(energy)(l)
-        along = jnp.sum(u * _hessian_times(energy, l, u), axis=-1)
+        gradient, hu = jax.jvp(jax.grad(energy), (l,), (u,))  # the gradient and the Hessian times u, at once
+        along = jnp.sum(u * hu, axis=-1)
         r = safe_norm(l)
         positive = r > 0
         across = jnp.where(positive, jnp.sum(gradient * u, axis=-1) / jnp.where(positive, r, 1.0), along)

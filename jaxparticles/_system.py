@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Scalar
 
-from ._hessian import AutodiffHessian, Linearisation
 from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPotential
+from ._hessian import AutodiffHessian, Linearisation
 from ._particles import Particles, kinetic_energy
 from ._solver.base import AbstractPartitionedSolver
 
