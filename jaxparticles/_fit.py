@@ -59,8 +59,11 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     - `progress`: `True` for a `tqdm.auto` progress bar (steps done, rate, time left, loss; it
         renders in notebooks too), or a `tqdm` bar of your own. Default `False`.
 
-    The loss may be NaN where a solve fails (see [`jaxparticles.trajectory_loss`][]): L-BFGS's
-    line search then shortens the step. The `losses` are those of the accepted iterates.
+    The loss may be NaN where a solve fails (see [`jaxparticles.trajectory_loss`][]). With a line
+    search (the default L-BFGS), a trial point whose loss *or gradient* is not finite counts as
+    outside the domain (an infinite loss), so the search shortens the step and the iterates stay
+    finite. A first-order optimiser has no such recourse: its loss turns NaN. The `losses` are
+    those of the accepted iterates.
     """
     optimizer = optax.lbfgs() if optimizer is None else optimizer
     if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
@@ -74,6 +77,7 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     objective = lambda th: loss_fn(to_model(th))
     state = optimizer.init(theta)
     if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
+        objective = _outside_where_not_finite(objective)
         value_and_grad = optax.value_and_grad_from_state(objective)
     else:  # a first-order optimiser (Adam, SGD, ...)
         value_and_grad = lambda th, state: jax.value_and_grad(objective)(th)
@@ -97,6 +101,39 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         bar.close()
     stacked = jtu.tree_map(lambda *a: jnp.stack(a), *history)
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
+
+
+def _outside_where_not_finite(objective: Callable) -> Callable:
+    """`objective`, with an infinite value and a zero gradient wherever its value or any entry
+    of its gradient is not finite.
+
+    A line search treats an infinite value as a point outside the domain and shortens its step;
+    a finite value with an infinite or NaN gradient (a trajectory on the edge of blowing up)
+    would otherwise be accepted and turn the next search direction into NaN. Differentiating
+    the guarded objective evaluates `objective`'s value and gradient once, as
+    `jax.value_and_grad` would.
+    """
+
+    def value_and_grad(th):
+        value, grad = jax.value_and_grad(objective)(th)
+        finite = jnp.isfinite(value)
+        for g in jtu.tree_leaves(grad):
+            finite = finite & jnp.all(jnp.isfinite(g))
+        value = jnp.where(finite, value, jnp.inf)
+        return value, jtu.tree_map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grad)
+
+    @jax.custom_vjp
+    def guarded(th):
+        return value_and_grad(th)[0]
+
+    def forward(th):
+        return value_and_grad(th)
+
+    def backward(grad, cotangent):
+        return (jtu.tree_map(lambda g: cotangent * g, grad),)
+
+    guarded.defvjp(forward, backward)
+    return guarded
 
 
 def _stores_value(state) -> bool:

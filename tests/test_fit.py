@@ -79,3 +79,29 @@ def test_batched_loss_is_the_mean_of_per_trajectory_losses():
     # the mask leaves the pinned particle out: the mean is over the 3 free particles only
     traj = jp.simulate(system, jp.Particles(p.x, v0s[0], p.m, p.pinned), t1=0.5, dt=1e-3, saveat=ts)
     np.testing.assert_allclose(one(v0s[0]), np.mean(np.sum(np.asarray(traj.x[:, 1:]) ** 2, -1)), rtol=1e-6)
+
+
+@jax.custom_jvp
+def _edge(theta):
+    """Zero, with an infinite derivative beyond 3: a loss that stays finite while its gradient
+    blows up, as a trajectory on the edge of instability does."""
+    return 0.0 * theta
+
+
+@_edge.defjvp
+def _edge_jvp(primals, tangents):
+    (theta,), (dtheta,) = primals, tangents
+    return 0.0 * theta, jnp.where(theta > 3.0, jnp.inf, 0.0) * dtheta
+
+
+def test_line_search_treats_non_finite_losses_and_gradients_as_outside_the_domain():
+    # (θ - 10)² on the domain θ <= 3, beyond which either the loss is NaN or only its gradient
+    # is infinite: L-BFGS, extrapolating towards 10, must stop at the edge θ = 3 (loss 49) with
+    # finite iterates and a loss that never increases.
+    for loss in (lambda th: jnp.where(th[0] > 3.0, jnp.nan, (th[0] - 10.0) ** 2),
+                 lambda th: (th[0] - 10.0) ** 2 + _edge(th[0])):
+        result = jp.fit(loss, jnp.array([0.0]), lambda m: m, steps=8, positive=False)
+        losses = np.asarray(result.losses)
+        assert np.all(np.isfinite(losses)) and np.all(np.diff(losses) <= 0)
+        np.testing.assert_allclose(result.model, [3.0], atol=1e-5)
+        np.testing.assert_allclose(losses[-1], 49.0, rtol=1e-5)
