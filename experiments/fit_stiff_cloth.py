@@ -20,6 +20,7 @@ peak memory of the loss's compiled gradient; `--out DIR` also saves the loss cur
 
     python experiments/fit_stiff_cloth.py
     python experiments/fit_stiff_cloth.py --steps 20 --out experiments/out
+    python experiments/fit_stiff_cloth.py --rows euler100 midpoint100   # implicit fits only
 """
 
 import argparse
@@ -85,35 +86,46 @@ def fit_with(p, truth, observed, solver, dt, steps):
     return dict(k=k, c=c, seconds=seconds, mib=mib, losses=np.asarray(result.losses))
 
 
+# The fits: label, solver, and its step as a multiple of symplectic Euler's stable step (for the
+# true system, "limit"; for twice its stiffness and damping, "limit_fit").
+ROWS = {
+    "symplectic": ("jp.SymplecticEuler", jp.SymplecticEuler(), 0.9, "limit_fit"),
+    "midpoint100": ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 100.0, "limit"),
+    "euler100": ("jp.ImplicitEuler", jp.ImplicitEuler(), 100.0, "limit"),
+    "midpoint20": ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 20.0, "limit"),
+}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=30, help="L-BFGS steps per fit (default 30)")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="save the loss curves here")
+    ap.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS),
+                    help="which fits to run (default: all): " + ", ".join(f"{k} ({v[0]})" for k, v in ROWS.items()))
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # the fits compare small differences of positions
 
     p, truth = scene()
     limit = explicit_limit(p, truth, K_TRUE)
-    # The explicit fit steps at the limit of the stiffest, most damped system its line search may
-    # try (twice the true values): beyond it a trial would diverge.
-    limit_fit = explicit_limit(p, scene(2 * K_TRUE, 2 * C_TRUE)[1], 2 * K_TRUE)
+    steps = {"limit": limit}
+    if any(ROWS[key][3] == "limit_fit" for key in args.rows):
+        # The explicit fit steps at the limit of the stiffest, most damped system its line search
+        # may try (twice the true values): beyond it a trial would diverge.
+        steps["limit_fit"] = explicit_limit(p, scene(2 * K_TRUE, 2 * C_TRUE)[1], 2 * K_TRUE)
     reference = jp.simulate(truth, p, t1=1.0, dt=limit / 20, solver=jp.VelocityVerlet(), saveat=jnp.asarray(TS))
     observed = reference.x
     print(f"{SIDE}x{SIDE} cloth with a {HEM * SIDE:g} kg hem, k = {K_TRUE:g} N/m, damping {C_TRUE:g} N s/m; "
           f"symplectic Euler's largest stable "
-          f"step {limit:.3e} s; observations by velocity Verlet at {limit / 20:.2e} s")
-    rows = [("jp.SymplecticEuler", jp.SymplecticEuler(), 0.9 * limit_fit),
-            ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 100 * limit),
-            ("jp.ImplicitEuler", jp.ImplicitEuler(), 100 * limit),
-            ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 20 * limit)]
+          f"step {limit:.3e} s; observations by velocity Verlet at {limit / 20:.2e} s", flush=True)
+    rows = [(ROWS[key][0], ROWS[key][1], ROWS[key][2] * steps[ROWS[key][3]]) for key in args.rows]
     print(f"{'solver':<22} {'dt (s)':>9} {'dt/limit':>9} {'k (N/m)':>9} {'k err':>8} {'c (N s/m)':>10} {'c err':>8} "
           f"{'fit (s)':>8} {'grad MiB':>9}")
     results = {}
     for name, solver, dt in rows:
         r = fit_with(p, truth, observed, solver, dt, args.steps)
-        results[name] = r
+        results[f"{name}, dt = {dt / limit:.3g} x limit"] = r
         print(f"{name:<22} {dt:9.2e} {dt / limit:9.1f} {r['k']:9.1f} {r['k'] / K_TRUE - 1:+8.2%} {r['c']:10.4f} "
-              f"{r['c'] / C_TRUE - 1:+8.2%} {r['seconds']:8.1f} {r['mib']:9.1f}")
+              f"{r['c'] / C_TRUE - 1:+8.2%} {r['seconds']:8.1f} {r['mib']:9.1f}", flush=True)
     if args.out is not None:
         fig, ax = subplots(figsize=(6, 3.5))
         for name, r in results.items():

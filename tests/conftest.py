@@ -1,3 +1,4 @@
+import os
 import pathlib
 import sys
 
@@ -10,6 +11,10 @@ import pytest
 # passes still run, so the programs compute the same operations): about a
 # sixth less time. The benchmarks in benchmarks/ time the default settings users get.
 jax.config.update("jax_disable_most_optimizations", True)
+# XLA:CPU's elemental emitters compile these many small programs faster than its fusion emitters
+# (the same operations, differently generated loops; the suite takes about a third less time).
+# XLA reads the flag when the backend starts, which is after this file is imported.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
 # The experiments' problem definitions (`experiments/problems.py`), shared with the tests.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))

@@ -47,9 +47,9 @@ def _case(path, failure):
     capacity = kwargs.pop("capacity", 16 if path == "rebuild" else None)
     kwargs = dict(PATHS[path], **kwargs)
     if path == "exact" and failure == "step budget":
-        # Exact impacts' own budget: more impacts than max_impacts (three particles bouncing on
-        # the ground, each about every 0.64 s).
-        kwargs.update(t1=3.0, dt=1e-3)
+        # Exact impacts' own budget: more impacts than max_impacts (three particles falling
+        # 0.5 m each reach the ground at about 0.32 s: three impacts against a budget of two).
+        kwargs.update(contact=jp.ExactImpacts(max_impacts=2), t1=0.5, dt=1e-3)
         kwargs.pop("max_steps")
         message = "max_impacts"
     if path == "exact" and failure == "non-finite state":

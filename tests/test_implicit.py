@@ -264,12 +264,14 @@ def test_an_unconverged_solve_is_a_failure_raised_or_returned():
     assert jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=newton, throw=False).result != diffrax.RESULTS.successful
 
 
-def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_settings_are_refused():
+def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_settings_are_refused(x64):
+    # The same steps: equal to rounding (float64, where the CG solves' stopping points cannot
+    # differ by a float32-sized amount between the two compiled programs).
     p, system = jp.scenes.rope(n=5, stiffness=1e4)
     solver = jp.ImplicitMidpoint()
     sol = diffrax.diffeqsolve(diffrax.ODETerm(system.prepare(solver)), solver, 0.0, 0.5, 0.01, (p.x, p.v), (p.m, p.free))
     traj = jp.simulate(system, p, t1=0.5, dt=0.01, solver=solver)
-    np.testing.assert_allclose(sol.ys[0][-1], traj.x[-1], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(sol.ys[0][-1], traj.x[-1], rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="needs a jaxparticles vector field"):
         diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, args: y), solver, 0.0, 0.1, 0.01, (p.x, p.v), (p.m, p.free))
     for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5)):
