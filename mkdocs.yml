@@ -56,6 +56,7 @@ nav:
   - Guides:
       - State, forces and energies: guides/forces.md
       - Contact: guides/contact.md
+      - Hard constraints: guides/constraints.md
       - Solvers and stiffness: guides/solvers.md
       - Fitting: guides/fitting.md
       - Speed: guides/speed.md

@@ -40,6 +40,7 @@ from ._forces.base import (
 )
 from ._forces.contact import SoftSpheres as SoftSpheres
 from ._forces.constraint import Coincidence as Coincidence, Constraint as Constraint, Distance as Distance
+from ._constraints import HardConstraint as HardConstraint
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential
 from ._forces.mouse import MouseSpring as MouseSpring
@@ -55,6 +56,7 @@ from ._simulate import (
 )
 from ._solver.hard_contact import HardContactEuler as HardContactEuler
 from ._solver.implicit import ImplicitEuler as ImplicitEuler, ImplicitMidpoint as ImplicitMidpoint
+from ._solver.projected import ProjectedSolver as ProjectedSolver
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
 from ._system import System as System, VectorField as VectorField

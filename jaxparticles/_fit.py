@@ -144,8 +144,9 @@ def _stores_value(state) -> bool:
 
 
 def _leaf_name(path) -> str:
-    # `System` keeps its forces in `_forces`/`_colliders`, read through `forces`/`colliders`.
-    return jtu.keystr(path).replace("._forces", ".forces").replace("._colliders", ".colliders")
+    # `System` keeps its parts in `_forces`/`_colliders`/`_constraints`, read without the underscore.
+    return (jtu.keystr(path).replace("._forces", ".forces").replace("._colliders", ".colliders")
+            .replace("._constraints", ".constraints"))
 
 
 def _check_positive(params) -> None:

@@ -4,23 +4,16 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 from jaxtyping import Array, Float, Scalar
 
+from . import _constraints
+from ._constraints import HardConstraint
 from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPotential
 from ._hessian import AutodiffHessian, Linearisation
 from ._particles import Particles, kinetic_energy
-from ._solver.base import AbstractPartitionedSolver
+from ._solver.base import is_explicit
 
-# Solvers that only evaluate the vector field, never its Jacobian (a whitelist: implicit and
-# any future Jacobian-using solvers must see a vector field that supports `jax.jvp`), besides
-# the partitioned solvers that say they are explicit.
-_EXPLICIT_SOLVERS = (diffrax.AbstractERK, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.ReversibleHeun)
-
-
-def _explicit(solver) -> bool:
-    if isinstance(solver, AbstractPartitionedSolver):
-        return not solver.implicit
-    return isinstance(solver, _EXPLICIT_SOLVERS)
 # Adjoints that differentiate in reverse mode only. (Not BacksolveAdjoint: its own solver may
 # be implicit, and would take `jax.jvp` of the vector field's vjp.)
 _REVERSE_ONLY_ADJOINTS = (diffrax.RecursiveCheckpointAdjoint,)
@@ -82,6 +75,23 @@ def _force(field, x, v, m, t):
 
 
 @eqx.filter_jit
+def _constraint_force(field, x, v, m, free, t):
+    if not field.constraints:
+        return jnp.zeros_like(x)
+    w = jnp.asarray(free, x.dtype) / m
+    return _constraints.constraint_force(field.constraints, field.constraint_solver, x, v, field.force(x, v, m, t), w)
+
+
+@eqx.filter_jit
+def _multipliers(field, x, v, m, free, t):
+    if not field.constraints:
+        return ()
+    w = jnp.asarray(free, x.dtype) / m
+    lam = _constraints.multipliers(field.constraints, field.constraint_solver, x, v, field.force(x, v, m, t), w)
+    return _constraints.split(field.constraints, x, lam)
+
+
+@eqx.filter_jit
 def _potential_energy(forces, x, m, t):
     return sum((f.potential_energy(x, m, t) for f in forces if isinstance(f, AbstractPotential)), jnp.zeros((), x.dtype))
 
@@ -101,6 +111,9 @@ class VectorField(eqx.Module):
     forces: tuple[AbstractForce, ...] | None
     # Whether pair and grid forces carry their hand-organised reverse rule (no forward mode).
     reverse_mode: bool = eqx.field(static=True)
+    # Hard constraints (None when there are none) and the lineax solver of their multipliers.
+    constraints: tuple[HardConstraint, ...] | None = None
+    constraint_solver: object = eqx.field(static=True, default=None)
 
     @property
     def velocity_dependent(self) -> bool:
@@ -115,9 +128,20 @@ class VectorField(eqx.Module):
         """The forces linearised at `(x, v, t)` for an implicit step; see `linearise`."""
         return linearise(self.forces or (), x, v, m, t)
 
+    def total_force(self, x, v, m, free, t) -> Float[Array, "N d"]:
+        r"""The applied forces plus the hard constraints' force $J^\top \lambda$ (N) `(N, d)`;
+        `free` `(N,)` (1 free, 0 pinned: a pinned particle has infinite mass for the
+        multipliers)."""
+        f = self.force(x, v, m, t)
+        if not self.constraints:
+            return f
+        w = jnp.asarray(free, x.dtype) / m
+        return f + _constraints.constraint_force(self.constraints, self.constraint_solver, x, v, f, w)
+
     def acceleration(self, t, x, v, m, free) -> Float[Array, "N d"]:
-        """`f/m` (m/s²) `(N, d)`, zero where `free` `(N,)` is 0."""
-        return self.force(x, v, m, t) * (free / m)[:, None]
+        """`f/m` (m/s²) `(N, d)` of the applied and constraint forces, zero where `free` `(N,)`
+        is 0."""
+        return self.total_force(x, v, m, free, t) * (free / m)[:, None]
 
     def __call__(self, t, y, args):
         x, v = y
@@ -141,6 +165,15 @@ class System(eqx.Module):
         `Springs`, `ForceField`, `Potential`, `Constraint`.
     - `colliders`: a sequence of colliders. A collider contributes through the same interface as
         a force (a contact energy, a damping/friction dissipation). Default: none.
+    - `constraints`: a sequence of [`jaxparticles.HardConstraint`][]s, held by Lagrange
+        multipliers (Witkin's constrained dynamics; see `jaxparticles._constraints`). Their
+        force is part of the vector field, so every solver and contact model sees it. Default:
+        none.
+    - `constraint_solver`: the lineax solver of the multipliers' system $J W J^\top \lambda = b$.
+        Default `None`: `lineax.SVD()` (dense; a least-squares, minimum-norm $\lambda$ for
+        redundant constraints) up to 128 scalar constraints, beyond them matrix-free
+        `lineax.CG` at sqrt(eps) relative tolerance. For thousands of redundant constraints,
+        `lineax.LSMR(rtol, atol)` (matrix-free least squares).
 
     A `System` is a pytree: its float fields (stiffness, damping, g, …) are leaves that
     `jax.grad`, `jax.vmap` and optimisers see; index arrays ride along as integer leaves.
@@ -149,10 +182,13 @@ class System(eqx.Module):
     # None when empty (see `VectorField.forces`).
     _forces: tuple[AbstractForce, ...] | None
     _colliders: tuple[AbstractForce, ...] | None
+    _constraints: tuple[HardConstraint, ...] | None
+    constraint_solver: object = eqx.field(static=True)
 
-    def __init__(self, forces=(), colliders=()):
+    def __init__(self, forces=(), colliders=(), constraints=(), constraint_solver=None):
         forces = (forces,) if isinstance(forces, AbstractForce) else tuple(forces)
         colliders = (colliders,) if isinstance(colliders, AbstractForce) else tuple(colliders)
+        constraints = (constraints,) if isinstance(constraints, HardConstraint) else tuple(constraints)
         for field, items in (("forces", forces), ("colliders", colliders)):
             for i, f in enumerate(items):
                 if not isinstance(f, AbstractForce):
@@ -160,7 +196,15 @@ class System(eqx.Module):
                         f"System.{field}[{i}]: expected a jaxparticles force (an AbstractForce), "
                         f"got {type(f).__name__}"
                     )
+        for i, h in enumerate(constraints):
+            if not isinstance(h, HardConstraint):
+                raise ValueError(f"System.constraints[{i}]: expected a jaxparticles.HardConstraint, got "
+                                 f"{type(h).__name__} (a penalty jaxparticles.Constraint is a force: "
+                                 "put it in forces)")
+        if constraint_solver is not None and not isinstance(constraint_solver, lx.AbstractLinearSolver):
+            raise ValueError(f"System.constraint_solver: expected a lineax solver, got {type(constraint_solver).__name__}")
         self._forces, self._colliders = forces or None, colliders or None
+        self._constraints, self.constraint_solver = constraints or None, constraint_solver
 
     @property
     def forces(self) -> tuple[AbstractForce, ...]:
@@ -173,6 +217,11 @@ class System(eqx.Module):
         return self._colliders or ()
 
     @property
+    def constraints(self) -> tuple[HardConstraint, ...]:
+        """The hard constraints, a tuple."""
+        return self._constraints or ()
+
+    @property
     def _all(self):
         return self.forces + self.colliders
 
@@ -181,8 +230,8 @@ class System(eqx.Module):
         """Whether any force may depend on velocity (dissipations, user direct forces).
 
         A solver that updates velocities without seeing them (`diffrax.SemiImplicitEuler`)
-        would silently drop such a force."""
-        return any(f.velocity_dependent for f in self._all)
+        would silently drop such a force). Hard constraints are: their force depends on velocity."""
+        return bool(self.constraints) or any(f.velocity_dependent for f in self._all)
 
     def check(self, p: Particles) -> Float[Array, "N d"]:
         """Check every force against `p` (index ranges, dimensions); see `AbstractForce.check`.
@@ -192,6 +241,10 @@ class System(eqx.Module):
         x = p.x
         for f in self._all:
             x = f.check(x)
+        for h in self.constraints:
+            x = h.check(x)
+            if p.pinned is not None:
+                h.check_consistent(x, p.pinned)
         return x
 
     def prepare(self, solver: diffrax.AbstractSolver | None = None, adjoint: diffrax.AbstractAdjoint | None = None,
@@ -203,14 +256,15 @@ class System(eqx.Module):
         field (an explicit one), pair and grid forces with their faster hand-organised reverse
         rules. `colliders=False` leaves the colliders' soft contact out (the hard and exact
         contact models handle them themselves)."""
-        reverse = isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and _explicit(solver)
+        reverse = isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and is_explicit(solver)
         forces = self._all if colliders else self.forces
-        return VectorField(tuple(f.specialize() for f in forces) or None, reverse)
+        return VectorField(tuple(f.specialize() for f in forces) or None, reverse, self._constraints,
+                           self.constraint_solver)
 
     # -- what the system's state has -------------------------------------------------------------
 
     def _field(self) -> VectorField:
-        return VectorField(self._all or None, False)
+        return VectorField(self._all or None, False, self._constraints, self.constraint_solver)
 
     def force(self, p: Particles, t: Scalar = 0.0) -> Float[Array, "N d"]:
         """Total force (N) on each particle of `p` at time `t` (s), shape `(N, d)`.
@@ -218,6 +272,23 @@ class System(eqx.Module):
         Pinned particles are included (the load their pins carry); they do not move under it."""
         x = self.check(p)
         return _force(self._field(), x, p.v, p.m, jnp.asarray(t, x.dtype))
+
+    def constraint_force(self, p: Particles, t: Scalar = 0.0) -> Float[Array, "N d"]:
+        r"""The hard constraints' force $\hat Q = J^\top \lambda$ (N) on each particle of `p` at
+        time `t` (s), `(N, d)`: what holds the constraints against the applied forces
+        ([`jaxparticles.System.force`][]). Zeros without constraints."""
+        x = self.check(p)
+        return _constraint_force(self._field(), x, p.v, p.m, p.free, jnp.asarray(t, x.dtype))
+
+    def multipliers(self, p: Particles, t: Scalar = 0.0) -> tuple[Array, ...]:
+        r"""The Lagrange multipliers $\lambda$ of `p` at time `t` (s), one array per
+        [`jaxparticles.HardConstraint`][], shaped like its `values` (`(M, ...)` for `(M, k)`
+        indices). Units: N per unit of `c`. A constraint's force on its particles is
+        $\lambda\, \partial c/\partial x$: for a `Distance` rod $\lambda = -T$, with $T$ (N) its
+        tension (the pull on the first particle is $\lambda \hat u$, $\hat u$ pointing from
+        the second particle to the first)."""
+        x = self.check(p)
+        return _multipliers(self._field(), x, p.v, p.m, p.free, jnp.asarray(t, x.dtype))
 
     def potential_energy(self, p: Particles, t: Scalar = 0.0) -> Scalar:
         """Total potential energy (J) of `p` at time `t`, a scalar."""

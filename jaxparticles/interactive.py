@@ -4,6 +4,7 @@
     python -m jaxparticles.interactive --scene cloth   # a 32 x 32 cloth (1024 particles)
     python -m jaxparticles.interactive --scene cloud   # 1000 particles bouncing in a box
     python -m jaxparticles.interactive --scene stiff-cloth   # k = 1e5 N/m, implicit steps of 1/60 s
+    python -m jaxparticles.interactive --scene rigid-chain   # hard constraints: 20 rigid links
 
 Press on a particle and drag: a [`jaxparticles.MouseSpring`][] pulls it toward the pointer;
 release to let go. Keys: space pauses, `r` resets, `g` toggles gravity. The frame rate is shown
@@ -27,28 +28,35 @@ import numpy as np
 
 from . import scenes
 from ._colliders.shapes import Box, Plane
+from ._constraints import HardConstraint
+from ._forces.constraint import Distance
+from ._forces.drag import Drag
 from ._forces.gravity import Gravity
 from ._forces.mouse import MouseSpring
 from ._particles import Particles
 from ._simulate import simulate
 from ._solver.implicit import ImplicitEuler
+from ._solver.projected import ProjectedSolver
+from ._solver.velocity_verlet import VelocityVerlet
 from ._system import System
 
-SCENES = ("rope", "cloth", "cloud", "stiff-cloth")
+SCENES = ("rope", "cloth", "cloud", "stiff-cloth", "rigid-chain")
 # The scenes stepped by another solver than symplectic Euler (see `scene_solver`).
-_SOLVERS = {"stiff-cloth": ImplicitEuler}
+_SOLVERS = {"stiff-cloth": ImplicitEuler, "rigid-chain": lambda: ProjectedSolver(VelocityVerlet())}
 
 
 def scene_solver(name: str):
-    """The solver a scene is stepped with: `None` (symplectic Euler) for every scene but
-    "stiff-cloth", whose springs (k = 1e5 N/m on 1 g particles, an explicit limit of about
-    5e-5 s) are stepped by [`jaxparticles.ImplicitEuler`][] at 1/60 s, 300 times that."""
+    """The solver a scene is stepped with: `None` (symplectic Euler) for every scene but two.
+    "stiff-cloth"'s springs (k = 1e5 N/m on 1 g particles, an explicit limit of about 5e-5 s)
+    are stepped by [`jaxparticles.ImplicitEuler`][] at 1/60 s, 300 times that. "rigid-chain"'s
+    hard constraints by velocity Verlet, projected back onto the links after every step
+    ([`jaxparticles.ProjectedSolver`][])."""
     return _SOLVERS[name]() if name in _SOLVERS else None
 
 
 def scene(name: str):
-    """The interactive scenes: `(particles, system, dt)` for "rope", "cloth", "cloud" or
-    "stiff-cloth" (step it with `scene_solver(name)`)."""
+    """The interactive scenes: `(particles, system, dt)` for "rope", "cloth", "cloud",
+    "stiff-cloth" or "rigid-chain" (step it with `scene_solver(name)`)."""
     if name == "rope":
         p, system = scenes.rope(n=30, length=1.5, mass=0.3, stiffness=2000.0, damping=0.5, drag=0.02)
         ground = Plane(jnp.array([0.0, -1.6]), jnp.array([0.0, 1.0]), stiffness=2e3, damping=5.0, friction=0.3)
@@ -69,6 +77,14 @@ def scene(name: str):
         p, system = scenes.cloud(n=1000, radius=0.4, mass=1.0, center=(0.0, 0.3), speed=2.0, dim=2)
         box = Box(jnp.array([0.0, 0.0]), jnp.array([1.0, 1.0]), inside=True, stiffness=2e3, damping=0.5)
         return p, System(system.forces, colliders=[box]), 1e-3
+    if name == "rigid-chain":
+        # 20 rigid links of 7.5 cm (hard constraints, Lagrange multipliers) hung from a pin.
+        n, link = 21, 0.075
+        x = jnp.stack([link * jnp.arange(n) - 0.75, jnp.zeros(n)], axis=1)
+        p = Particles(x, m=0.05, pinned=[0])
+        links = HardConstraint(Distance(link), jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1))
+        ground = Plane(jnp.array([0.0, -1.6]), jnp.array([0.0, 1.0]), stiffness=2e3, damping=5.0, friction=0.3)
+        return p, System([Gravity(jnp.array([0.0, -9.81])), Drag(0.01)], colliders=[ground], constraints=[links]), 2e-3
     raise ValueError(f"interactive: scene must be one of {SCENES}, got {name!r}")
 
 
@@ -82,7 +98,7 @@ def _advance(system, mouse, gravity_on, particles, steps_dt, solver):
     TRACES[0] += 1
     steps, dt = steps_dt
     forces = tuple(eqx.tree_at(lambda g: g.g, f, f.g * gravity_on) if isinstance(f, Gravity) else f for f in system.forces)
-    live = System(forces + (mouse,), system.colliders)
+    live = System(forces + (mouse,), system.colliders, system.constraints, system.constraint_solver)
     traj = simulate(live, particles, t1=steps * dt, dt=dt, solver=solver)
     return traj.x[-1], traj.v[-1]
 
@@ -98,8 +114,8 @@ class InteractiveSimulation:
         time when the machine keeps up). Default 30.
     - `mouse_stiffness`, `mouse_damping`: the mouse spring's $k_s$ (N/m) and $k_d$ (N·s/m);
         default: as stiff as the explicit step allows with margin, for the mean particle mass
-        `m`: `k_s = 0.5 m/dt²` (`ω dt ≈ 0.7`), `k_d = 0.2 m/dt`; with an implicit `solver`,
-        100 N/m per kg of the scene's total mass `M`, `k_d = 2 sqrt(k_s m)`.
+        `m`: `k_s = 0.5 m/dt²` (`ω dt ≈ 0.7`), `k_d = 0.2 m/dt`; with an implicit `solver`
+        or hard constraints, 100 N/m per kg of the scene's total mass `M`, `k_d = 2 sqrt(k_s m)`.
     - `axes`: which two coordinates are shown, default `(0, d - 1)` (x–y in 2-D, x–z in 3-D:
         "down" is the last axis); in 3-D the hidden coordinate of the anchor follows the particle.
     - `figure`: an existing figure to draw into (default: a new one).
@@ -130,8 +146,10 @@ class InteractiveSimulation:
         self.steps = max(1, int(round(1.0 / (fps * dt))))
         self.dt = float(dt)
         m = float(np.mean(np.asarray(particles.m)))
-        if getattr(solver, "implicit", False):
-            # No stability limit: strong enough to swing the whole scene (100 N/m per kg).
+        if getattr(solver, "implicit", False) or system.constraints:
+            # Implicit steps have no stability limit; with hard constraints a stiff mouse spring
+            # would pull the whole constrained body through one particle (a taut chain's tension
+            # makes it stiff across): strong enough to swing the whole scene (100 N/m per kg).
             k_s = 100.0 * float(np.sum(np.asarray(particles.m)))
             k_d = 2.0 * np.sqrt(k_s * m)
         else:

@@ -98,22 +98,26 @@ def test_keys_pause_reset_and_toggle_gravity(rope_window):
     assert int(shown.group(2)) == sim.initial.n
 
 
-@pytest.mark.parametrize("name", ["cloth", "cloud", "stiff-cloth"])
+@pytest.mark.parametrize("name", ["cloth", "cloud", "stiff-cloth", "rigid-chain"])
 def test_the_other_scenes_run_and_can_be_dragged(name):
     p, system, dt = interactive.scene(name)
     sim = interactive.InteractiveSimulation(p, system, dt=dt, solver=interactive.scene_solver(name))
     sim.frame()
     i = int(np.argmax(np.asarray(p.x)[:, -1]))  # the top particle (a free one for the cloud)
-    if name in ("cloth", "stiff-cloth"):
-        i = p.n - 1  # the bottom corner, free
+    if name in ("cloth", "stiff-cloth", "rigid-chain"):
+        i = p.n - 1  # the bottom corner (the chain's free end)
     start = np.asarray(sim.particles.x[i])[list(sim.axes_shown)]
     assert sim.press(*start) is not None
-    target = start + np.array([0.3, 0.2])
+    # (the chain starts straight, at full reach from its pin: pulled back towards it)
+    target = start + np.array([-0.3 if name == "rigid-chain" else 0.3, 0.2])
     sim.move(*target)
     for _ in range(15):
         sim.frame()
     now = np.asarray(sim.particles.x[sim.grabbed])[list(sim.axes_shown)]
     assert np.linalg.norm(now - target) < 0.5 * np.linalg.norm(start - target)
+    if name == "rigid-chain":  # dragged, the links kept their length
+        x = np.asarray(sim.particles.x)
+        np.testing.assert_allclose(np.linalg.norm(np.diff(x, axis=0), axis=1), 0.075, atol=1e-5)
 
 
 def test_unknown_scene_is_a_clear_error():

@@ -40,7 +40,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .base import AbstractPartitionedSolver
+from .base import AbstractPartitionedSolver, vector_field_of
 
 
 class AbstractImplicitSolver(AbstractPartitionedSolver):
@@ -90,7 +90,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
-        field = _vector_field(terms, self)
+        field = vector_field_of(terms, self)
         x0, v0 = y0
         m, free = args
         h = t1 - t0
@@ -110,7 +110,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     def _linearised(self, field, x0, v0, m, mask, mass, h, t):
         theta = self.theta
         alpha, beta = theta * h, (theta * h) ** 2
-        f0 = field.force(x0, v0, m, t)
+        f0 = field.total_force(x0, v0, m, mask[:, 0], t)
         lin = field.linearise(x0, v0, m, t)
 
         def matrix(z):  # on the free particles; the identity on the pinned ones
@@ -147,7 +147,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         iterations = self.default_iterations if self.iterations is None else self.iterations
         for _ in range(iterations - 1):
             vt = v0 + theta * dv
-            residual = mass * dv - h * field.force(x0 + theta * h * vt, vt, m, t)
+            residual = mass * dv - h * field.total_force(x0 + theta * h * vt, vt, m, mask[:, 0], t)
             delta, failed_now = solve(-residual * mask)
             dv, failed = dv + delta, failed | failed_now
         return dv, _failed_if(failed)
@@ -158,7 +158,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         def residual(dv, args):  # (m/s): Δv - h f/m on the free particles, Δv on the pinned
             field, x0, v0, m, mask, h, t = args
             vt = v0 + theta * dv
-            f = field.force(x0 + theta * h * vt, vt, m, t)
+            f = field.total_force(x0 + theta * h * vt, vt, m, mask[:, 0], t)
             return mask * (dv - h * f / m[:, None]) + (1 - mask) * dv
 
         _, _, rtol, atol = self._tolerances(x0.dtype)
@@ -174,23 +174,6 @@ def _failed_if(failed) -> diffrax.RESULTS:
     # One code for an implicit step whose linear or nonlinear solve did not converge (lineax's
     # own `max_steps_reached` would read as the solve's whole step budget).
     return diffrax.RESULTS.where(failed, diffrax.RESULTS.nonlinear_max_steps_reached, diffrax.RESULTS.successful)
-
-
-def _vector_field(terms, solver):
-    from .._system import System, VectorField
-
-    term = terms
-    while hasattr(term, "term"):  # diffrax's wrappers (WrapTerm, ...) hold the user's term
-        term = term.term
-    vf = getattr(term, "vector_field", None)
-    if isinstance(vf, VectorField):
-        return vf
-    if isinstance(getattr(vf, "__self__", None), System):  # diffrax.ODETerm(system.vector_field)
-        return vf.__self__.prepare(solver)
-    raise ValueError(
-        f"{type(solver).__name__}: needs a jaxparticles vector field (it linearises the system's "
-        "energies), got a term whose vector field is "
-        f"{type(vf).__name__}; use jaxparticles.simulate, or diffrax.ODETerm(system.prepare(solver))")
 
 
 class ImplicitEuler(AbstractImplicitSolver):

@@ -1,0 +1,224 @@
+r"""Hard constraints: Witkin's constrained dynamics with Lagrange multipliers.
+
+For behaviour functions stacked into one vector $C(x)$ (every [`jaxparticles.HardConstraint`][]'s
+values, flattened), with $J = \partial C/\partial x$ and the inverse masses $W = M^{-1}$ (zero on
+pinned particles), the multipliers $\lambda$ solve (Witkin, *Constrained Dynamics*, in *Physically
+Based Modeling*, SIGGRAPH 2001)
+
+$$J W J^\top \lambda = -\dot J \dot x - J W Q - k_s C - k_d \dot C,$$
+
+and the constraint force $\hat Q = J^\top \lambda$ added to the applied forces $Q$ makes
+$\ddot C = -k_s C - k_d \dot C$: $C = 0$ is held, and drift from it decays. Everything comes from
+$C$ by automatic differentiation: $J v$ and $\dot J \dot x$ by `jax.jvp` (the latter is the second
+directional derivative of $C$ along $\dot x$), $J^\top \lambda$ by `jax.vjp`, so $J W J^\top$ is
+applied matrix-free, or formed densely with `jax.jacfwd` for a few constraints.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._forces.base import wrap_fn
+from ._validation import as_float, as_index, check_index_range, check_scalar_or, concrete
+
+# Feedback against drift: C̈ = -ks C - kd Ċ is critically damped at ω = 10 rad/s (a 0.1 s decay).
+DEFAULT_STIFFNESS = 100.0
+DEFAULT_DAMPING = 20.0
+# Up to this many scalar constraints the multipliers are solved densely (SVD), beyond them by
+# matrix-free conjugate gradients.
+DENSE_LIMIT = 128
+
+
+class HardConstraint(eqx.Module):
+    r"""A behaviour function held at zero by a Lagrange multiplier (Witkin's constrained
+    dynamics), instead of pulled towards it by a spring ([`jaxparticles.Constraint`][]).
+
+    **Arguments:**
+
+    - `fn`: the behaviour function `fn(xs) -> c` of the chosen positions `xs` `(k, d)` (m), a
+        scalar or an array: e.g. [`jaxparticles.Distance`][]`(r)` (a rigid rod),
+        [`jaxparticles.Coincidence`][]`()` (a ball joint), or any function, such as
+        `lambda xs: jnp.sum(xs[0] ** 2) - R**2` for a bead on a circular wire of radius `R`
+        about the origin (an `eqx.Module` keeps its parameters differentiable).
+    - `indices`: which particles, `(k,)` for one constraint or `(M, k)` for `M` of the same
+        function (vectorised with `jax.vmap`).
+    - `stiffness`: $k_s$ (1/s²), the feedback gain on $c$ against drift, `>= 0`, a scalar or
+        `(M,)`. Default 100.
+    - `damping`: $k_d$ (1/s), the feedback gain on $\dot c$, `>= 0`, a scalar or `(M,)`.
+        Default 20: with the default stiffness, drift decays critically damped at 10 rad/s.
+
+    The gains do not set how well the constraint holds (the multipliers hold it exactly, up to
+    the integration error); they set how fast that error is pulled back. Choose
+    $k_s = \omega^2$, $k_d = 2\omega$ with $\omega h \ll 1$ for a step `h`.
+    """
+
+    fn: object
+    indices: Int[Array, "*M k"]
+    stiffness: Float[Array, "*M"]
+    damping: Float[Array, "*M"]
+
+    def __init__(self, fn, indices, *, stiffness=DEFAULT_STIFFNESS, damping=DEFAULT_DAMPING):
+        self.fn = wrap_fn(fn, "HardConstraint.fn")
+        indices = as_index(indices, "HardConstraint.indices")
+        if indices.ndim not in (1, 2) or indices.shape[-1] == 0:
+            raise ValueError(f"HardConstraint.indices: expected shape (k,) or (M, k), got shape {indices.shape}")
+        self.indices = indices
+        shape = indices.shape[:-1]
+        for name, value in (("stiffness", stiffness), ("damping", damping)):
+            a = check_scalar_or(as_float(value, f"HardConstraint.{name}", sign="nonnegative"), shape,
+                                f"HardConstraint.{name}", "one per constraint")
+            setattr(self, name, a)
+
+    def check(self, x: Float[Array, "N d"]) -> Float[Array, "N d"]:
+        """The index range against `x` `(N, d)`, and the behaviour function's output: it must
+        accept the chosen positions `(k, d)` and return floats. Raises `ValueError` naming the
+        field."""
+        x = check_index_range(self.indices, x.shape[0], "HardConstraint.indices", x)
+        xs = jax.ShapeDtypeStruct((self.indices.shape[-1], x.shape[1]), x.dtype)
+        try:
+            out = jax.eval_shape(self.fn, xs)
+        except Exception as e:
+            raise ValueError(f"HardConstraint.fn: cannot be called with the chosen positions of shape "
+                             f"{xs.shape} (k, d): {type(e).__name__}: {e}") from None
+        leaves = jax.tree_util.tree_leaves(out)
+        if len(leaves) != 1 or not jnp.issubdtype(leaves[0].dtype, jnp.floating):
+            raise ValueError(f"HardConstraint.fn: must return one float array (a scalar or an array c), got {out}")
+        return x
+
+    def check_consistent(self, x, pinned) -> None:
+        """A constraint whose particles are all pinned cannot be satisfied by moving them: with
+        concrete `x` `(N, d)` and `pinned` `(N,)` (bool), such a constraint must already hold
+        (to sqrt(eps) of the positions' scale), else `ValueError`."""
+        xs, pins, idx = concrete(x), concrete(pinned), concrete(self.indices)
+        leaves = jax.tree_util.tree_leaves(self.fn)
+        if xs is None or pins is None or idx is None or any(concrete(leaf) is None for leaf in leaves):
+            return
+        rows = np.atleast_2d(idx)
+        stuck = np.all(pins[rows], axis=-1)
+        if not np.any(stuck):
+            return
+        c = np.asarray(self.values(jnp.asarray(xs))).reshape(rows.shape[0], -1)
+        tol = np.sqrt(np.finfo(xs.dtype).eps) * (1.0 + np.max(np.abs(xs)))
+        bad = stuck & np.any(np.abs(c) > tol, axis=-1)
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"HardConstraint.indices: constraint {i} (particles {rows[i].tolist()}) involves only "
+                             f"pinned particles and does not hold (|c| = {float(np.max(np.abs(c[i]))):.3g}): "
+                             "nothing can move to satisfy it")
+
+    def values(self, x: Float[Array, "N d"]) -> Float[Array, "..."]:
+        """`c` of every constraint at positions `x`: `fn`'s output, with a leading `(M,)` axis for
+        `(M, k)` indices."""
+        if self.indices.ndim == 1:
+            return jnp.asarray(self.fn(x[self.indices]))
+        return jax.vmap(lambda xs: jnp.asarray(self.fn(xs)))(x[self.indices])
+
+    def _gains(self, shape: tuple, dtype) -> tuple[Array, Array]:
+        """`(ks, kd)` broadcast to the shape of `values` and flattened."""
+        def expand(g):
+            g = g.astype(dtype)
+            return jnp.broadcast_to(jnp.reshape(g, g.shape + (1,) * (len(shape) - g.ndim)), shape).ravel()
+
+        return expand(self.stiffness), expand(self.damping)
+
+
+def _stacked(constraints, x):
+    """`C(x)`: every constraint's values, flattened and concatenated, `(n_c,)`."""
+    return jnp.concatenate([jnp.ravel(h.values(x)) for h in constraints])
+
+
+def _shapes(constraints, x) -> list[tuple]:
+    return [jax.eval_shape(h.values, x).shape for h in constraints]
+
+
+def solver_for(solver, n: int, dtype) -> lx.AbstractLinearSolver:
+    """`solver`, or by default: a dense SVD (a least-squares, minimum-norm λ for redundant
+    constraints) up to `DENSE_LIMIT` scalar constraints `n`, beyond them matrix-free conjugate
+    gradients at sqrt(eps) relative tolerance, at most `10 n` iterations."""
+    if solver is not None:
+        return solver
+    if n <= DENSE_LIMIT:
+        return lx.SVD()
+    tol = float(np.sqrt(np.finfo(dtype).eps))
+    return lx.CG(rtol=tol, atol=tol, max_steps=10 * n)
+
+
+_DENSE = (lx.SVD, lx.QR, lx.LU, lx.Cholesky)
+
+
+def _solve(constraints, solver, x, w, rhs, what: str):
+    """`(J W Jᵀ)⁻¹ rhs` at positions `x` (a least-squares, minimum-norm solution for redundant
+    constraints with a dense solver), with `J` the constraints' Jacobian at `x`."""
+    C = lambda y: _stacked(constraints, y)
+    _, J = jax.linearize(C, x)
+    JT = jax.linear_transpose(J, x)
+    n = rhs.shape[0]
+    solver = solver_for(solver, n, x.dtype)
+    tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+    if isinstance(solver, _DENSE):
+        Jm = jax.jacfwd(C)(x).reshape(n, -1)
+        operator = lx.MatrixLinearOperator((Jm * jnp.repeat(w, x.shape[1])[None, :]) @ Jm.T, tags)
+    else:
+        operator = lx.FunctionLinearOperator(lambda lam: J(w[:, None] * JT(lam)[0]),
+                                             jax.ShapeDtypeStruct((n,), x.dtype), tags)
+    # Scaled to a largest entry of 1 (the tolerances are then relative); no derivative flows
+    # through the scale: the solution does not depend on it.
+    scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs)))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    sol = lx.linear_solve(operator, rhs / scale, solver, throw=False)
+    return eqx.error_if(sol.value * scale, sol.result != lx.RESULTS.successful,
+                        f"jaxparticles: the {what} linear solve did not converge; give "
+                        "System(constraint_solver=...) more steps, or lineax.SVD() for redundant constraints")
+
+
+def _transposed(constraints, x, lam):
+    """`Jᵀ λ` `(N, d)`."""
+    _, vjp = jax.vjp(lambda y: _stacked(constraints, y), x)
+    return vjp(lam)[0]
+
+
+def multipliers(constraints, solver, x, v, f, w) -> Float[Array, " n_c"]:
+    r"""The Lagrange multipliers $\lambda$ `(n_c,)` for positions `x`, velocities `v`, applied
+    forces `f` `(N, d)` (N) and inverse masses `w` `(N,)` (1/kg, zero on pinned particles); see
+    the module docstring. `solver`: a lineax solver, or `None` for `solver_for`'s default."""
+    C = lambda y: _stacked(constraints, y)
+    c, J = jax.linearize(C, x)
+    c_dot = J(v)
+    jdot_v = jax.jvp(lambda y: jax.jvp(C, (y,), (v,))[1], (x,), (v,))[1]  # d/dt (J) v, along v
+    gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, _shapes(constraints, x))]
+    ks, kd = (jnp.concatenate(g) for g in zip(*gains))
+    b = -jdot_v - J(w[:, None] * f) - ks * c - kd * c_dot
+    return _solve(constraints, solver, x, w, b, "Lagrange multipliers'")
+
+
+def constraint_force(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
+    r"""The constraint force $\hat Q = J^\top \lambda$ `(N, d)` (N); see `multipliers`."""
+    return _transposed(constraints, x, multipliers(constraints, solver, x, v, f, w))
+
+
+def project(constraints, solver, x, v, w, iterations: int):
+    r"""Positions and velocities `(N, d)` moved back onto $C = 0$ and $\dot C = 0$ along the
+    mass-weighted normal: `iterations` Gauss–Newton steps
+    $x \leftarrow x - W J^\top (J W J^\top)^{-1} C(x)$ (quadratically convergent from a
+    step's small drift), then $v \leftarrow v - W J^\top (J W J^\top)^{-1} J v$ at the new
+    positions. Pinned particles (`w = 0`) do not move. Differentiable (the steps are unrolled)."""
+    C = lambda y: _stacked(constraints, y)
+    for _ in range(iterations):
+        mu = _solve(constraints, solver, x, w, C(x), "projection's")
+        x = x - w[:, None] * _transposed(constraints, x, mu)
+    c_dot = jax.jvp(C, (x,), (v,))[1]
+    nu = _solve(constraints, solver, x, w, c_dot, "projection's")
+    return x, v - w[:, None] * _transposed(constraints, x, nu)
+
+
+def split(constraints, x, lam) -> tuple:
+    """`λ` `(n_c,)` split per constraint object, each shaped like its `values(x)`."""
+    out, start = [], 0
+    for shape in _shapes(constraints, x):
+        size = int(np.prod(shape))
+        out.append(lam[start:start + size].reshape(shape))
+        start += size
+    return tuple(out)

@@ -1,0 +1,253 @@
+"""Hard constraints (Witkin's constrained dynamics): pendulum periods against closed forms, a
+double pendulum against scipy on its Lagrangian equations in the two angles, a bead on a wire,
+stiff springs converging to rigid rods, redundant constraints, gradients against finite
+differences, and bad input."""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.special import ellipk
+
+import jaxparticles as jp
+
+G = 9.81
+
+
+def _pendulum(theta0, length=1.0, mass=0.5):
+    """A bob on a rigid rod from a pinned pivot at the origin, released from rest at `theta0`."""
+    x0 = jnp.array([[0.0, 0.0], [length * np.sin(theta0), -length * np.cos(theta0)]])
+    p = jp.Particles(x0, m=jnp.array([1.0, mass]), pinned=[0])
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))],
+                       constraints=[jp.HardConstraint(jp.Distance(length), jnp.array([0, 1]))])
+    return p, system
+
+
+def _period(ts, xs):
+    """The mean period of a signal from its downward zero crossings (linearly interpolated)."""
+    i = np.where((xs[:-1] > 0) & (xs[1:] <= 0))[0]
+    crossings = ts[i] + (ts[i + 1] - ts[i]) * xs[i] / (xs[i] - xs[i + 1])
+    return np.mean(np.diff(crossings))
+
+
+@pytest.mark.parametrize("theta0", [0.01, 2.5])
+def test_pendulum_period_matches_the_closed_form(x64, theta0):
+    # Small amplitude: 2π sqrt(L/g) (the next term, θ0²/16, is 6e-6 at 0.01 rad). Large: the
+    # exact period 4 sqrt(L/g) K(sin²(θ0/2)), K the complete elliptic integral of the first kind.
+    p, system = _pendulum(theta0)
+    exact = 4 * np.sqrt(1.0 / G) * ellipk(np.sin(theta0 / 2) ** 2)
+    if theta0 < 0.1:
+        np.testing.assert_allclose(exact, 2 * np.pi * np.sqrt(1.0 / G), rtol=1e-5)
+    ts = np.linspace(0.0, 3.2 * exact, 4001)
+    traj = jp.simulate(system, p, t1=float(ts[-1]), dt=1e-3, solver=diffrax.Dopri8(), saveat=jnp.asarray(ts),
+                       stepsize_controller=diffrax.PIDController(rtol=1e-11, atol=1e-11), max_steps=100_000)
+    np.testing.assert_allclose(_period(ts, np.asarray(traj.x[:, 1, 0])), exact, rtol=1e-7)
+    # Released from rest the rod carries the bob's weight along it: tension m g cos θ0, λ = -T.
+    (lam,) = system.multipliers(p)
+    np.testing.assert_allclose(lam, -0.5 * G * np.cos(theta0), rtol=1e-12)
+    np.testing.assert_allclose(system.constraint_force(p)[1] + system.force(p)[1],
+                               -0.5 * G * np.sin(theta0) * np.array([np.cos(theta0), np.sin(theta0)]), rtol=1e-10, atol=1e-12)
+
+
+def _double_pendulum_reference(th, w, m1, m2, l1, l2, ts):
+    """The double pendulum's Lagrangian equations in the angles from the vertical, by scipy."""
+
+    def rhs(t, y):
+        t1, t2, w1, w2 = y
+        d = t1 - t2
+        den = 2 * m1 + m2 - m2 * np.cos(2 * d)
+        a1 = (-G * (2 * m1 + m2) * np.sin(t1) - m2 * G * np.sin(t1 - 2 * t2)
+              - 2 * np.sin(d) * m2 * (w2**2 * l2 + w1**2 * l1 * np.cos(d))) / (l1 * den)
+        a2 = 2 * np.sin(d) * (w1**2 * l1 * (m1 + m2) + G * (m1 + m2) * np.cos(t1) + w2**2 * l2 * m2 * np.cos(d)) / (l2 * den)
+        return [w1, w2, a1, a2]
+
+    sol = solve_ivp(rhs, (0.0, ts[-1]), [*th, *w], method="DOP853", t_eval=ts, rtol=1e-13, atol=1e-13)
+    t1, t2 = sol.y[0], sol.y[1]
+    x1 = np.stack([l1 * np.sin(t1), -l1 * np.cos(t1)], -1)
+    return x1, x1 + np.stack([l2 * np.sin(t2), -l2 * np.cos(t2)], -1)
+
+
+def test_double_pendulum_matches_scipy_on_its_lagrangian_equations(x64):
+    m1, m2, l1, l2 = 1.0, 0.6, 0.8, 0.5
+    th, w = (1.2, -0.4), (0.5, 2.0)
+    x1 = np.array([l1 * np.sin(th[0]), -l1 * np.cos(th[0])])
+    x2 = x1 + np.array([l2 * np.sin(th[1]), -l2 * np.cos(th[1])])
+    v1 = l1 * w[0] * np.array([np.cos(th[0]), np.sin(th[0])])
+    v2 = v1 + l2 * w[1] * np.array([np.cos(th[1]), np.sin(th[1])])
+    p = jp.Particles(jnp.asarray([[0.0, 0.0], x1, x2]), jnp.asarray([[0.0, 0.0], v1, v2]), m=jnp.array([1.0, m1, m2]), pinned=[0])
+    rods = [jp.HardConstraint(jp.Distance(l1), jnp.array([0, 1])), jp.HardConstraint(jp.Distance(l2), jnp.array([1, 2]))]
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=rods)
+    ts = np.linspace(0.0, 2.0, 21)
+    traj = jp.simulate(system, p, t1=2.0, dt=1e-3, solver=diffrax.Dopri8(), saveat=jnp.asarray(ts),
+                       stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12), max_steps=100_000)
+    ref1, ref2 = _double_pendulum_reference(th, w, m1, m2, l1, l2, ts)
+    np.testing.assert_allclose(traj.x[:, 1], ref1, atol=1e-6)
+    np.testing.assert_allclose(traj.x[:, 2], ref2, atol=1e-6)
+
+
+def _bead(R=0.5):
+    """A 0.2 kg bead on a circular wire of radius R about the origin (a world anchor: the
+    constraint c = |x| - R of one particle), started at the side moving down at 1 m/s."""
+    wire = jp.HardConstraint(lambda xs: jnp.sqrt(jnp.sum(xs[0] ** 2)) - R, jnp.array([0]))
+    p = jp.Particles(jnp.array([[R, 0.0]]), jnp.array([[0.0, -1.0]]), m=0.2)
+    return p, jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[wire])
+
+
+@pytest.mark.parametrize("solver, c_max, e_max", [
+    (diffrax.Tsit5(), 1e-9, 1e-9),                                   # 4th order, feedback only
+    (jp.ProjectedSolver(jp.VelocityVerlet()), 1e-12, 1e-3),          # 2nd order, projected
+    (jp.ProjectedSolver(jp.ImplicitMidpoint()), 1e-12, 1e-3),
+    (jp.ImplicitMidpoint(), 1e-5, 1e-3),
+], ids=["tsit5", "projected-verlet", "projected-implicit-midpoint", "implicit-midpoint"])
+def test_bead_on_a_wire_stays_on_it_and_keeps_its_energy(x64, solver, c_max, e_max):
+    # 10^4 steps of 1 ms. The constraint force does no work: the energy is conserved, and the
+    # bead stays on the wire (|c| = ||x| - R|) to the solver's or the projection's precision.
+    R = 0.5
+    p, system = _bead(R)
+    ts = jnp.linspace(0.0, 10.0, 1001)
+    traj = jp.simulate(system, p, t1=10.0, dt=1e-3, solver=solver, saveat=ts)
+    c = np.abs(np.linalg.norm(np.asarray(traj.x[:, 0]), axis=1) - R)
+    energy = 0.5 * 0.2 * np.sum(np.asarray(traj.v[:, 0]) ** 2, axis=1) + 0.2 * G * np.asarray(traj.x[:, 0, 1])
+    assert c.max() < c_max
+    assert np.abs(energy - energy[0]).max() < e_max * energy[0]
+    # The bead went around: from the side, at 1 m/s it swings up to 5 cm above the start.
+    np.testing.assert_allclose(np.asarray(traj.x[:, 0, 1]).max(), 1.0 / (2 * G), rtol=1e-3)
+
+
+def test_projection_holds_the_wire_in_float32():
+    R = 0.5
+    p, system = _bead(R)
+    traj = jp.simulate(system, p, t1=10.0, dt=1e-3, solver=jp.ProjectedSolver(jp.VelocityVerlet()),
+                       saveat=jnp.linspace(0.0, 10.0, 101))
+    assert traj.x.dtype == jnp.float32
+    assert np.abs(np.linalg.norm(np.asarray(traj.x[:, 0]), axis=1) - R).max() < 1e-6
+
+
+def test_redundant_rods_give_a_rigid_body_without_nan(x64):
+    # A square of four particles braced by both diagonals: six rods on eight coordinates, of
+    # which only five are independent (a rigid body in the plane keeps three), so J W Jᵀ is
+    # singular and the multipliers are the least-squares, minimum-norm solution. Thrown
+    # spinning, it stays rigid; the rods' forces are internal, so its centre of mass falls
+    # freely (x = x0 + v0 t + g t²/2), and its angular momentum about the centre is constant.
+    a = 0.3
+    x = jnp.array([[0.0, 0.0], [a, 0.0], [a, a], [0.0, a]])
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [0, 2], [1, 3]])
+    lengths = np.linalg.norm(np.asarray(x)[pairs[:, 0]] - np.asarray(x)[pairs[:, 1]], axis=1)
+    rods = [jp.HardConstraint(jp.Distance(r), jnp.asarray(ij)) for ij, r in zip(pairs, lengths)]
+    omega, v0 = 3.0, jnp.array([0.5, 2.0])  # spin (rad/s) about the centre, and a throw (m/s)
+    centre = x.mean(axis=0)
+    v = v0 + omega * jnp.stack([-(x[:, 1] - centre[1]), x[:, 0] - centre[0]], axis=1)
+    m = jnp.array([0.1, 0.2, 0.3, 0.4])
+    p = jp.Particles(x, v, m=m)
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=rods)
+    lams = system.multipliers(p)
+    assert all(np.all(np.isfinite(lam)) for lam in lams)
+    ts = jnp.linspace(0.0, 1.0, 11)
+    traj = jp.simulate(system, p, t1=1.0, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts)
+    xs = np.asarray(traj.x)
+    np.testing.assert_allclose(np.linalg.norm(xs[:, pairs[:, 0]] - xs[:, pairs[:, 1]], axis=-1),
+                               np.broadcast_to(lengths, (11, 6)), atol=1e-9)
+    com = np.einsum("n,tnd->td", np.asarray(m), xs) / float(m.sum())
+    com0, vcom0, t = np.asarray(m @ x / m.sum()), np.asarray(m @ v / m.sum()), np.asarray(ts)[:, None]
+    np.testing.assert_allclose(com, com0 + vcom0 * t + 0.5 * np.array([0.0, -G]) * t**2, atol=1e-9)
+    rel, vel = xs - com[:, None], np.asarray(traj.v) - np.einsum("n,tnd->td", np.asarray(m), np.asarray(traj.v))[:, None] / float(m.sum())
+    spin = np.einsum("n,tn->t", np.asarray(m), rel[..., 0] * vel[..., 1] - rel[..., 1] * vel[..., 0])
+    np.testing.assert_allclose(spin, spin[0], rtol=1e-9)
+    grad = jax.grad(lambda r: jnp.sum(jp.simulate(
+        eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p, t1=0.1, dt=1e-2, solver=diffrax.Tsit5()).x[-1]))(lengths[0])
+    assert np.isfinite(grad)
+
+
+def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
+    # 150 rigid links (more than the 128 solved densely by default): conjugate gradients on
+    # J W Jᵀ, matrix-free, against the dense SVD solve of the same system.
+    n, link = 151, 0.02
+    x = jnp.stack([link * jnp.arange(n), jnp.zeros(n)], axis=1)
+    links = jp.HardConstraint(jp.Distance(link), jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1))
+    p = jp.Particles(x, m=0.01, pinned=[0])
+    forces = [jp.Gravity(jnp.array([0.0, -G]))]
+    run = lambda solver: jp.simulate(jp.System(forces, constraints=[links], constraint_solver=solver), p, t1=0.1, dt=1e-3,
+                                     solver=jp.VelocityVerlet())
+    free, dense = run(None), run(lx.SVD())
+    np.testing.assert_allclose(free.x[-1], dense.x[-1], atol=1e-9)
+    assert float(jnp.min(free.x[-1, 1:, 1])) < -1e-3  # it fell
+
+
+def test_stiff_springs_converge_to_rigid_rods(x64):
+    # A three-link chain hung from a pin and swinging: springs of stiffness k in place of the
+    # rods approach the rigid chain as k grows, the gap falling about as 1/k (the stretch m g / k).
+    n, link = 4, 0.25
+    x = jnp.stack([link * jnp.arange(n), jnp.zeros(n)], axis=1)
+    pairs = jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1)
+    p = jp.Particles(x, m=0.1, pinned=[0])
+    gravity = jp.Gravity(jnp.array([0.0, -G]))
+    ts = jnp.linspace(0.0, 0.5, 11)
+    rigid = jp.simulate(jp.System([gravity], constraints=[jp.HardConstraint(jp.Distance(link), pairs)]), p, t1=0.5, dt=1e-4,
+                        solver=diffrax.Tsit5(), saveat=ts)
+    gaps = []
+    for k in (1e3, 1e4, 1e5):
+        springy = jp.simulate(jp.System([gravity, jp.Springs(pairs, k, 0.0, link)]), p, t1=0.5, dt=1e-4,
+                              solver=diffrax.Tsit5(), saveat=ts)
+        gaps.append(float(jnp.max(jnp.abs(springy.x - rigid.x))))
+    assert gaps[0] > 5 * gaps[1] > 25 * gaps[2], gaps
+
+
+def _swing_loss(params):
+    length, mass, v0 = params
+    p = jp.Particles(jnp.stack([jnp.zeros(2), jnp.array([length * 0.6, -length * 0.8])]),
+                     jnp.stack([jnp.zeros(2), v0]), m=jnp.stack([jnp.array(1.0), mass]), pinned=[0])
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G])), jp.Drag(0.05)],
+                       constraints=[jp.HardConstraint(jp.Distance(length), jnp.array([0, 1]))])
+    traj = jp.simulate(system, p, t1=0.6, dt=0.01, solver=diffrax.Tsit5(), saveat=jnp.array([0.3, 0.6]))
+    return jnp.sum(traj.x[:, 1] * jnp.array([1.0, 0.5])) + jnp.sum(traj.v[-1, 1] ** 2)
+
+
+def test_gradients_match_central_differences(x64):
+    # Rod length, bob mass (drag makes the motion depend on it) and initial velocity, through
+    # the multipliers' dense solve (lineax's implicit rule), with the system built inside jit.
+    params = (jnp.array(0.9), jnp.array(0.3), jnp.array([0.4, 0.3]))
+    grads = jax.jit(jax.grad(_swing_loss))(params)
+    # Batched over two initial velocities with vmap: the first equals the unbatched gradient.
+    batched = jax.jit(jax.vmap(jax.grad(_swing_loss), in_axes=((None, None, 0),)))(
+        (params[0], params[1], jnp.stack([params[2], -params[2]])))
+    for a, b in zip(batched, grads):
+        np.testing.assert_allclose(a[0], b, rtol=1e-12)
+    f = jax.jit(_swing_loss)
+    for i, e in ((0, 1e-3), (1, 1e-3)):
+        at = lambda s: float(f(tuple(q + s * e if j == i else q for j, q in enumerate(params))))
+        np.testing.assert_allclose(grads[i], (-at(2) + 8 * at(1) - 8 * at(-1) + at(-2)) / (12 * e), rtol=1e-6)
+    for a in range(2):
+        e = 1e-3 * jnp.eye(2)[a]
+        at = lambda s: float(f((params[0], params[1], params[2] + s * e)))
+        np.testing.assert_allclose(grads[2][a], (-at(2) + 8 * at(1) - 8 * at(-1) + at(-2)) / 12e-3, rtol=1e-6)
+
+
+def test_bad_constraints_raise_value_errors_naming_the_field():
+    x = jnp.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    gravity = jp.Gravity(jnp.array([0.0, -G]))
+    cases = [
+        (lambda: jp.HardConstraint(jp.Distance(1.0), jnp.array([0, 3])), jp.Particles(x), "HardConstraint.indices"),
+        (lambda: jp.HardConstraint(jp.Distance(1.0), jnp.array([[0, 1, 2]]).reshape(1, 1, 3)), None, "HardConstraint.indices"),
+        (lambda: jp.HardConstraint(jp.Distance(1.0), jnp.array([0, 1]), stiffness=-1.0), None, "HardConstraint.stiffness"),
+        (lambda: jp.HardConstraint(jp.Distance(1.0), jnp.array([[0, 1], [1, 2]]), damping=jnp.ones(3)), None, "HardConstraint.damping"),
+        (lambda: jp.HardConstraint("not a function", jnp.array([0, 1])), None, "HardConstraint.fn"),
+        # a c of the wrong kind: written for 3-d positions, integer output
+        (lambda: jp.HardConstraint(lambda xs: xs[0] @ jnp.ones(3) - 1.0, jnp.array([0, 1])), jp.Particles(x), "HardConstraint.fn"),
+        (lambda: jp.HardConstraint(lambda xs: jnp.int32(1), jnp.array([0, 1])), jp.Particles(x), "HardConstraint.fn"),
+        # inconsistent: both particles pinned, 1 m apart, told to be 0.5 m apart
+        (lambda: jp.HardConstraint(jp.Distance(0.5), jnp.array([0, 1])), jp.Particles(x, pinned=[0, 1]), "only pinned"),
+    ]
+    for build, particles, message in cases:
+        with pytest.raises(ValueError, match=message):
+            system = jp.System([gravity], constraints=[build()])
+            system.force(particles)
+    with pytest.raises(ValueError, match=r"System.constraints\[0\]"):
+        jp.System([gravity], constraints=[jp.Constraint(jp.Distance(1.0), jnp.array([0, 1]), 10.0)])
+    with pytest.raises(ValueError, match="System.constraint_solver"):
+        jp.System([gravity], constraints=[], constraint_solver="svd")
+    with pytest.raises(ValueError, match="ProjectedSolver.iterations"):
+        jp.ProjectedSolver(jp.SymplecticEuler(), iterations=0)
