@@ -71,6 +71,7 @@ nav:
       - Gradient accuracy: experiments/gradient-accuracy.md
       - Identifiability: experiments/identifiability.md
       - Fitting a stiff cloth: experiments/fit-stiff-cloth.md
+      - Constrained dynamics: experiments/constrained-dynamics.md
       - Granular pile: experiments/granular-pile.md
       - Interactive frame rate: experiments/interactive-fps.md
   - Benchmarks: benchmarks.md

@@ -31,7 +31,7 @@ def window(name, seconds=10.0):
     import matplotlib.pyplot as plt
 
     p, system, dt = interactive.scene(name)
-    sim = interactive.InteractiveSimulation(p, system, dt=dt)
+    sim = interactive.InteractiveSimulation(p, system, dt=dt, solver=interactive.scene_solver(name))
     state = {"k": 0, "start": None}
 
     def tick():
@@ -63,10 +63,10 @@ def main(argv=None):
     if args.window:
         window(args.window)
         return
-    print(f"{'scene':<8}{'particles':>10}{'steps/frame':>13}{'step (ms)':>11}{'draw (ms)':>11}{'frames/s':>10}{'re-traces while dragging':>26}")
+    print(f"{'scene':<12}{'particles':>10}{'steps/frame':>13}{'step (ms)':>11}{'draw (ms)':>11}{'frames/s':>10}{'re-traces while dragging':>26}")
     for name in interactive.SCENES:
         p, system, dt = interactive.scene(name)
-        sim = interactive.InteractiveSimulation(p, system, dt=dt)
+        sim = interactive.InteractiveSimulation(p, system, dt=dt, solver=interactive.scene_solver(name))
         for _ in range(3):
             sim.frame()  # compile, first draw
         i = p.n - 1
@@ -82,11 +82,11 @@ def main(argv=None):
         # the step alone, for the split
         for _ in range(30):
             t0 = time.perf_counter()
-            x, _ = interactive._advance(sim.system, sim.mouse, sim.gravity_on, sim.particles, (sim.steps, sim.dt))
+            x, _ = sim.simulate_frame()
             x.block_until_ready()
             step_times.append(time.perf_counter() - t0)
         step, frame = np.median(step_times), np.median(frame_times)
-        print(f"{name:<8}{p.n:>10}{sim.steps:>13}{step * 1e3:>11.1f}{(frame - step) * 1e3:>11.1f}{1 / frame:>10.1f}{interactive.TRACES[0] - traces:>26}")
+        print(f"{name:<12}{p.n:>10}{sim.steps:>13}{step * 1e3:>11.1f}{(frame - step) * 1e3:>11.1f}{1 / frame:>10.1f}{interactive.TRACES[0] - traces:>26}")
 
 
 if __name__ == "__main__":

@@ -149,7 +149,7 @@ def solver_for(solver, n: int, dtype) -> lx.AbstractLinearSolver:
 _DENSE = (lx.SVD, lx.QR, lx.LU, lx.Cholesky)
 
 
-def _solve(constraints, solver, x, w, rhs, what: str):
+def _solve(constraints, solver, x, w, rhs):
     """`(J W Jᵀ)⁻¹ rhs` at positions `x` (a least-squares, minimum-norm solution for redundant
     constraints with a dense solver), with `J` the constraints' Jacobian at `x`."""
     C = lambda y: _stacked(constraints, y)
@@ -169,9 +169,10 @@ def _solve(constraints, solver, x, w, rhs, what: str):
     scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs)))
     scale = jnp.where(scale > 0, scale, 1.0)
     sol = lx.linear_solve(operator, rhs / scale, solver, throw=False)
-    return eqx.error_if(sol.value * scale, sol.result != lx.RESULTS.successful,
-                        f"jaxparticles: the {what} linear solve did not converge; give "
-                        "System(constraint_solver=...) more steps, or lineax.SVD() for redundant constraints")
+    # A solve that failed (unconverged, or non-finite from a blown-up state) gives NaN, so that
+    # the state becomes non-finite: the one failure every driver raises, or returns with
+    # throw=False.
+    return jnp.where(sol.result == lx.RESULTS.successful, sol.value * scale, jnp.nan)
 
 
 def _transposed(constraints, x, lam):
@@ -191,7 +192,7 @@ def multipliers(constraints, solver, x, v, f, w) -> Float[Array, " n_c"]:
     gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, _shapes(constraints, x))]
     ks, kd = (jnp.concatenate(g) for g in zip(*gains))
     b = -jdot_v - J(w[:, None] * f) - ks * c - kd * c_dot
-    return _solve(constraints, solver, x, w, b, "Lagrange multipliers'")
+    return _solve(constraints, solver, x, w, b)
 
 
 def constraint_force(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
@@ -207,10 +208,10 @@ def project(constraints, solver, x, v, w, iterations: int):
     positions. Pinned particles (`w = 0`) do not move. Differentiable (the steps are unrolled)."""
     C = lambda y: _stacked(constraints, y)
     for _ in range(iterations):
-        mu = _solve(constraints, solver, x, w, C(x), "projection's")
+        mu = _solve(constraints, solver, x, w, C(x))
         x = x - w[:, None] * _transposed(constraints, x, mu)
     c_dot = jax.jvp(C, (x,), (v,))[1]
-    nu = _solve(constraints, solver, x, w, c_dot, "projection's")
+    nu = _solve(constraints, solver, x, w, c_dot)
     return x, v - w[:, None] * _transposed(constraints, x, nu)
 
 

@@ -40,7 +40,9 @@ NONFINITE_STATE = (  # (also diffrax's `nonfinite`)
     "the state became non-finite (NaN or inf) during the solve. The step is most likely too large "
     "for the stiffest spring or contact: explicit solvers need roughly dt < 2*sqrt(m/k) (and "
     "dt < m/k_d for damping). Reduce dt, or use an implicit solver: jaxparticles.ImplicitEuler() (large "
-    "fixed steps, matrix-free) or diffrax.Kvaerno5() with an adaptive stepsize_controller (small systems)."
+    "fixed steps, matrix-free) or diffrax.Kvaerno5() with an adaptive stepsize_controller (small systems). "
+    "With hard constraints, a multiplier solve that did not converge also gives a non-finite state: "
+    "give System(constraint_solver=...) more steps, or lineax.SVD() or lineax.LSMR() for redundant constraints."
 )
 LOST_PAIRS = (
     "contact pairs may have been lost: a neighbour list overflowed its capacities, or a particle "

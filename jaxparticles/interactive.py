@@ -264,11 +264,16 @@ class InteractiveSimulation:
 
     # -- the frame loop ---------------------------------------------------------------------
 
+    def simulate_frame(self):
+        """The positions and velocities `(N, d)` one frame (`1/fps` s of simulation) from now,
+        with the mouse spring and gravity as they are; changes nothing (`advance` keeps them)."""
+        return _advance(self.system, self.mouse, self.gravity_on, self.particles, (self.steps, self.dt), self.solver)
+
     def advance(self) -> None:
         """One frame: `1/fps` s of simulation (unless paused), then the drawing is updated."""
         start = time.perf_counter()
         if not self.paused:
-            x, v = _advance(self.system, self.mouse, self.gravity_on, self.particles, (self.steps, self.dt), self.solver)
+            x, v = self.simulate_frame()
             self.particles = Particles(x, v, self.particles.m, self.particles.pinned)
         self._draw()
         self.frame_times.append(time.perf_counter() - start)

@@ -157,6 +157,9 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     rel, vel = xs - com[:, None], np.asarray(traj.v) - np.einsum("n,tnd->td", np.asarray(m), np.asarray(traj.v))[:, None] / float(m.sum())
     spin = np.einsum("n,tn->t", np.asarray(m), rel[..., 0] * vel[..., 1] - rel[..., 1] * vel[..., 0])
     np.testing.assert_allclose(spin, spin[0], rtol=1e-9)
+    # Matrix-free least squares (LSMR) gives the same motion as the dense SVD.
+    lsmr = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=rods, constraint_solver=lx.LSMR(rtol=1e-12, atol=1e-12))
+    np.testing.assert_allclose(jp.simulate(lsmr, p, t1=1.0, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts).x, xs, atol=1e-8)
     grad = jax.grad(lambda r: jnp.sum(jp.simulate(
         eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p, t1=0.1, dt=1e-2, solver=diffrax.Tsit5()).x[-1]))(lengths[0])
     assert np.isfinite(grad)
@@ -251,3 +254,17 @@ def test_bad_constraints_raise_value_errors_naming_the_field():
         jp.System([gravity], constraints=[], constraint_solver="svd")
     with pytest.raises(ValueError, match="ProjectedSolver.iterations"):
         jp.ProjectedSolver(jp.SymplecticEuler(), iterations=0)
+
+
+def test_an_unconverged_multiplier_solve_is_a_failure_raised_or_returned():
+    # Conjugate gradients allowed one iteration on a three-link chain: the multipliers are NaN,
+    # the state non-finite, reported like every other failure.
+    n, link = 4, 0.25
+    pairs = jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1)
+    p = jp.Particles(jnp.stack([link * jnp.arange(n), jnp.zeros(n)], axis=1), m=0.1, pinned=[0])
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[jp.HardConstraint(jp.Distance(link), pairs)],
+                       constraint_solver=lx.CG(rtol=1e-9, atol=1e-9, max_steps=1))
+    with pytest.raises(Exception, match="non-finite"):
+        jax.jit(lambda s: jp.simulate(s, p, t1=0.1, dt=1e-3, solver=jp.VelocityVerlet()).x)(system).block_until_ready()
+    traj = jp.simulate(system, p, t1=0.1, dt=1e-3, solver=jp.VelocityVerlet(), throw=False)
+    assert traj.result == diffrax.RESULTS.nonfinite
