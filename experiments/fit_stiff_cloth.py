@@ -48,18 +48,22 @@ def scene(k=K_TRUE, c=C_TRUE):
 
 
 def stable(p, system, dt):
-    """Whether 0.1 s of symplectic Euler at `dt` stay finite and within 10 m."""
-    traj = jp.simulate(system, p, t1=0.1, dt=dt, throw=False)
+    """Whether the whole second of symplectic Euler at `dt` stays finite and within 10 m (a
+    slowly growing instability, such as the damping's on the light particles, may take most of
+    it to show)."""
+    traj = jp.simulate(system, p, t1=1.0, dt=dt, throw=False)
     return bool(traj.result == diffrax.RESULTS.successful) and bool(jnp.all(jnp.isfinite(traj.x))) and float(jnp.max(jnp.abs(traj.x))) < 10.0
 
 
 def explicit_limit(p, system, k):
-    """Symplectic Euler's largest stable step (s) for `system` (stiffness `k`), by bisection from
-    the estimate 2 / omega_max, omega_max^2 ~ 16 k / m (structural and shear springs on the light
-    particles)."""
+    """Symplectic Euler's largest stable step (s) for `system` (stiffness `k`), by bisection
+    between 1/100 and 4 times the estimate 2 / omega_max, omega_max^2 ~ 16 k / m (structural and
+    shear springs on the light particles; their damping may set a lower limit)."""
     guess = 2.0 / np.sqrt(16 * k / LIGHT)
-    lo, hi = guess / 4, guess * 4
-    for _ in range(10):
+    lo, hi = guess / 100, guess * 4
+    if not stable(p, system, lo):
+        raise RuntimeError(f"symplectic Euler is unstable even at {lo:.2e} s")
+    for _ in range(14):
         mid = np.sqrt(lo * hi)
         lo, hi = (mid, hi) if stable(p, system, mid) else (lo, mid)
     return lo
