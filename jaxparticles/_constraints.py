@@ -149,12 +149,11 @@ def solver_for(solver, n: int, dtype) -> lx.AbstractLinearSolver:
 _DENSE = (lx.SVD, lx.QR, lx.LU, lx.Cholesky)
 
 
-def _solve(constraints, solver, x, w, rhs):
+def _solve(constraints, solver, x, w, rhs, J=None):
     """`(J W Jᵀ)⁻¹ rhs` at positions `x` (a least-squares, minimum-norm solution for redundant
-    constraints with a dense solver), with `J` the constraints' Jacobian at `x`."""
+    constraints with a dense solver), with `J` the constraints' Jacobian at `x` (a
+    `jax.linearize` product, if the caller has one)."""
     C = lambda y: _stacked(constraints, y)
-    _, J = jax.linearize(C, x)
-    JT = jax.linear_transpose(J, x)
     n = rhs.shape[0]
     solver = solver_for(solver, n, x.dtype)
     tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
@@ -162,6 +161,9 @@ def _solve(constraints, solver, x, w, rhs):
         Jm = jax.jacfwd(C)(x).reshape(n, -1)
         operator = lx.MatrixLinearOperator((Jm * jnp.repeat(w, x.shape[1])[None, :]) @ Jm.T, tags)
     else:
+        if J is None:
+            _, J = jax.linearize(C, x)
+        JT = jax.linear_transpose(J, x)
         operator = lx.FunctionLinearOperator(lambda lam: J(w[:, None] * JT(lam)[0]),
                                              jax.ShapeDtypeStruct((n,), x.dtype), tags)
     # Scaled to a largest entry of 1 (the tolerances are then relative); no derivative flows
@@ -192,7 +194,7 @@ def multipliers(constraints, solver, x, v, f, w) -> Float[Array, " n_c"]:
     gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, _shapes(constraints, x))]
     ks, kd = (jnp.concatenate(g) for g in zip(*gains))
     b = -jdot_v - J(w[:, None] * f) - ks * c - kd * c_dot
-    return _solve(constraints, solver, x, w, b)
+    return _solve(constraints, solver, x, w, b, J)
 
 
 def constraint_force(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
