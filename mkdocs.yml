@@ -59,6 +59,7 @@ nav:
       - Hard constraints: guides/constraints.md
       - Solvers and stiffness: guides/solvers.md
       - Fitting: guides/fitting.md
+      - Data in and out: guides/data.md
       - Speed: guides/speed.md
       - Seeing and touching: guides/seeing.md
   - Experiments:

@@ -24,6 +24,8 @@ from ._contact_model import (
     HardContact as HardContact,
     SoftContact as SoftContact,
 )
+from ._example_data import example_data as example_data
+from ._export import export_npz as export_npz, export_vtk as export_vtk, links as links
 from ._fit import FitResult as FitResult, fit as fit, trainable as trainable
 from ._observations import (
     Observations as Observations,
@@ -59,6 +61,7 @@ from ._solver.implicit import ImplicitEuler as ImplicitEuler, ImplicitMidpoint a
 from ._solver.projected import ProjectedSolver as ProjectedSolver
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
+from ._serialisation import load as load, save as save, saved_header as saved_header
 from ._system import System as System, VectorField as VectorField
 from ._trajectory import Trajectory as Trajectory
 from . import numerics as numerics

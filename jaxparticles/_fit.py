@@ -4,6 +4,7 @@ Small and composable, optax-style: `fit` is a Python loop over one jitted optax 
 piece can be used on its own (`trainable` with `eqx.partition`, `squared_error` in any loss).
 """
 
+import pathlib
 from collections.abc import Callable
 
 import equinox as eqx
@@ -14,6 +15,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from ._serialisation import load, save, saved_header
 from ._validation import concrete
 
 
@@ -41,7 +43,7 @@ class FitResult(eqx.Module):
 
 
 def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 100, *,
-        positive: bool = True, progress=False) -> FitResult:
+        positive: bool = True, progress=False, checkpoint=None, every: int = 10) -> FitResult:
     r"""Minimise `loss_fn(model)` over the leaves `where(model)` with an optax optimiser.
 
     **Arguments:**
@@ -58,6 +60,16 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         is a `ValueError` naming it. `False` trains the values themselves.
     - `progress`: `True` for a `tqdm.auto` progress bar (steps done, rate, time left, loss; it
         renders in notebooks too), or a `tqdm` bar of your own. Default `False`.
+    - `checkpoint`: a file path, or `None` (default). The fit then saves its trained values,
+        the optimiser's state and the losses and history so far to this file (with
+        [`jaxparticles.save`][]) every `every` steps and after the last. If the file exists
+        when `fit` starts, it resumes from it: the iterates after resuming are those an
+        uninterrupted run takes, bit for bit (the optimiser's whole state is in the file).
+        A checkpoint of a fit with another starting model, trained leaves or optimiser is a
+        `ValueError`; so is one with more steps done than `steps` (a finished fit's checkpoint
+        returns its result without a step). The loss function is not recorded: resume with the
+        same one.
+    - `every`: steps between checkpoints, a positive integer. Default 10.
 
     The loss may be NaN where a solve fails (see [`jaxparticles.trajectory_loss`][]). With a line
     search (the default L-BFGS), a trial point whose loss *or gradient* is not finite counts as
@@ -76,6 +88,14 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     theta = jtu.tree_map(jnp.log, params) if positive else params
     objective = lambda th: loss_fn(to_model(th))
     state = optimizer.init(theta)
+    losses, history, start, theta0 = [], [], 0, theta
+    if checkpoint is not None:
+        checkpoint = pathlib.Path(checkpoint)
+        if not isinstance(every, int) or isinstance(every, bool) or every < 1:
+            raise ValueError(f"fit: every must be a positive integer, got {every!r}")
+        if checkpoint.exists():
+            theta, state, losses, history = _resume(checkpoint, theta, state, spec, to_model, steps)
+            start = len(losses)
     if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
         objective = _outside_where_not_finite(objective)
         value_and_grad = optax.value_and_grad_from_state(objective)
@@ -88,12 +108,15 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         updates, state = optimizer.update(grad, state, th, value=value, grad=grad, value_fn=objective)
         return optax.apply_updates(th, updates), state, value
 
-    losses, history = [], []
     bar = _progress_bar(progress, steps)
-    for _ in range(steps):
+    if bar is not None and start:
+        bar.update(start)
+    for k in range(start, steps):
         history.append(eqx.filter(to_model(theta), spec))
         theta, state, value = step(theta, state)
         losses.append(value)
+        if checkpoint is not None and ((k + 1) % every == 0 or k + 1 == steps):
+            _save_checkpoint(checkpoint, theta0, theta, state, losses, history)
         if bar is not None:
             bar.set_postfix(loss=f"{float(value):.3e}", refresh=False)
             bar.update(1)
@@ -101,6 +124,40 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         bar.close()
     stacked = jtu.tree_map(lambda *a: jnp.stack(a), *history)
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
+
+
+def _save_checkpoint(path, theta0, theta, state, losses, history) -> None:
+    tree = {"start": theta0, "theta": theta, "state": state, "losses": jnp.stack(losses),
+            "history": jtu.tree_map(lambda *a: jnp.stack(a), *history)}
+    save(path, tree, metadata={"fit_checkpoint": {"steps_done": len(losses)}})
+
+
+def _resume(path, theta, state, spec, to_model, steps):
+    """The trained values, optimiser state, losses and history saved at `path` by a fit that
+    started from `theta` with optimiser state `state`."""
+    header = saved_header(path)
+    meta = header.get("metadata", {}).get("fit_checkpoint")
+    if meta is None:
+        raise ValueError(f"fit: checkpoint {path} is not a fit checkpoint (it was written by jaxparticles.save)")
+    done = int(meta["steps_done"])
+    if done > steps:
+        raise ValueError(f"fit: checkpoint {path} holds {done} steps, more than steps={steps}; pass steps >= {done} or another path")
+    loss_dtype = next(r["dtype"] for r in header["leaves"] if r["path"] == "['losses']")
+    shape = lambda a: jax.ShapeDtypeStruct((done, *np.shape(a)), a.dtype)
+    like = {"start": theta, "theta": theta, "state": state,
+            "losses": jax.ShapeDtypeStruct((done,), np.dtype(loss_dtype)),
+            "history": jtu.tree_map(shape, eqx.filter(to_model(theta), spec))}
+    try:
+        saved = load(path, like)
+    except ValueError as e:
+        raise ValueError(f"fit: checkpoint {path} was written by a fit of other trained leaves or another optimiser ({e})") from None
+    same_start = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+                     zip(jtu.tree_leaves(saved["start"]), jtu.tree_leaves(theta)))
+    if not same_start:
+        raise ValueError(f"fit: checkpoint {path} was written by a fit from another starting model; pass another path to start afresh")
+    losses = list(saved["losses"])
+    history = [jtu.tree_map(lambda a, k=k: a[k], saved["history"]) for k in range(done)]
+    return saved["theta"], saved["state"], losses, history
 
 
 def _outside_where_not_finite(objective: Callable) -> Callable:

@@ -1,6 +1,6 @@
 """Observed motion, and the loss of a simulation against it (one trajectory or a batch)."""
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import equinox as eqx
 import jax
@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from . import _marker_files
 from ._particles import Particles
 from ._simulate import simulate
 from ._system import System
@@ -24,8 +25,14 @@ class Observations(eqx.Module):
         observed at the same times (a batch: [`jaxparticles.trajectory_loss`][] then takes the
         mean over them with `jax.vmap`).
     - `v`: observed velocities (m/s), the shape of `x`, or `None` (default: positions only).
-    - `mask`: which particles are observed, a boolean `(N,)` (default: all). Unobserved
-        particles are simulated but do not enter the loss.
+    - `mask`: which samples are observed, boolean: `(N,)` for particles observed at every
+        time, `(T, N)` (or `(B, T, N)` for a batch) for samples missing at some times (a
+        marker lost for a few frames). Default: all. Unobserved particles are simulated but
+        do not enter the loss; the positions of missing samples are not read (any finite
+        value).
+
+    Observations from files (tracked markers, with missing samples) come from
+    [`jaxparticles.Observations.from_csv`][] and [`jaxparticles.Observations.from_npz`][].
     """
 
     ts: Float[Array, " T"]
@@ -53,11 +60,67 @@ class Observations(eqx.Module):
         if mask is not None:
             raw_mask = concrete(mask)
             mask = np.asarray(raw_mask) if raw_mask is not None else jnp.asarray(mask)
-            if mask.shape != (x.shape[-2],) or mask.dtype != bool:
-                raise ValueError(f"Observations.mask: expected a boolean array of shape ({x.shape[-2]},), got {mask.dtype} of shape {mask.shape}")
+            shapes = [(x.shape[-2],), x.shape[-3:-1]] + ([x.shape[:-1]] if x.ndim == 4 else [])
+            if mask.shape not in shapes or mask.dtype != bool:
+                raise ValueError(
+                    f"Observations.mask: expected a boolean array of shape {' or '.join(map(str, shapes))} "
+                    f"(particles, or samples), got {mask.dtype} of shape {mask.shape}")
             if raw_mask is not None and not mask.any():
                 raise ValueError("Observations.mask: no particle is observed")
+            if raw_mask is not None and mask.ndim == x.ndim - 1 and x.ndim == 4 and not mask.any(axis=(1, 2)).all():
+                raise ValueError("Observations.mask: a trajectory of the batch has no observed sample")
         self.ts, self.x, self.v, self.mask = ts, x, v, mask
+
+    @classmethod
+    def from_csv(cls, path, particles, *, markers: Mapping[str, int] | None = None, time_column: str = "t",
+                 length_unit="m", time_unit="s", t0=0.0, t1=None, delimiter: str = ",") -> "Observations":
+        """Tracked marker positions from a CSV file, one row per frame.
+
+        The header names a time column (`time_column`, default `t`) and, per marker, the
+        columns `<marker>_x`, `<marker>_y`, `<marker>_z` (the first one, two or three axes, the
+        same for every marker), in any order; lines starting with `#` are comments:
+
+        ```
+        t,tip_x,tip_y,tip_z,corner_x,corner_y,corner_z
+        0.000,0.50,0.00,0.00,0.00,0.00,0.00
+        0.033,0.49,,,0.00,0.00,0.00
+        ```
+
+        An empty cell or `nan` is a missing sample (a marker lost in that frame): the whole
+        sample of that marker and frame is left out of the loss through the `(T, N)` `mask`.
+
+        **Arguments:**
+
+        - `path`: the file.
+        - `particles`: the simulated [`jaxparticles.Particles`][] (their count `N` and
+            dimension `d`, checked against the file), or their count `N`.
+        - `markers`: marker name to particle index. Default `None`: the names are the
+            particle indices (`0_x`, `17_y`, ...). Particles without a marker are unobserved.
+        - `time_column`: the name of the time column.
+        - `length_unit`, `time_unit`: the file's units: `"m"`, `"cm"`, `"mm"` and `"s"`,
+            `"ms"`, or a number (metres or seconds per unit). The observations are in m and s.
+        - `t0`, `t1`: the simulated window (s): every time must lie in `[t0, t1]` (`t1=None`:
+            no upper bound).
+        - `delimiter`: the cell separator.
+
+        A ragged row, a cell that is not a number, a marker without a particle or with an index
+        outside `0..N-1`, two markers on one particle, times that do not increase strictly or
+        lie outside the window: each is a `ValueError` naming the line, column or marker.
+        """
+        t, x, mask = _marker_files.read_csv(path, particles, markers=markers, time_column=time_column, length_unit=length_unit,
+                                            time_unit=time_unit, t0=t0, t1=t1, delimiter=delimiter)
+        return cls(t, x, mask=mask)
+
+    @classmethod
+    def from_npz(cls, path, particles, *, markers: Mapping[str, int] | None = None, length_unit="m", time_unit="s",
+                 t0=0.0, t1=None) -> "Observations":
+        """Tracked marker positions from a NumPy `.npz` file holding `t` `(T,)`, `x` `(T, M, d)`
+        (NaN where a sample is missing) and optionally `markers` `(M,)` (names or particle
+        indices; default `0..M-1`). The arguments and checks are those of
+        [`jaxparticles.Observations.from_csv`][]."""
+        t, x, mask = _marker_files.read_npz(path, particles, markers=markers, length_unit=length_unit,
+                                            time_unit=time_unit, t0=t0, t1=t1)
+        return cls(t, x, mask=mask)
 
     @property
     def batched(self) -> bool:
@@ -66,14 +129,18 @@ class Observations(eqx.Module):
 
 
 def squared_error(predicted: Float[Array, "T N d"], observed: Float[Array, "T N d"], mask=None):
-    r"""Mean squared distance $\frac{1}{T N_\text{obs}} \sum_{t, i \in \text{obs}} |x_{ti} - y_{ti}|^2$
-    (m²) between predicted and observed positions (or velocities, (m/s)²), over the particles
-    with `mask` `(N,)` true (default: all)."""
-    err = jnp.sum((predicted - observed) ** 2, axis=-1)  # (T, N)
+    r"""Mean squared distance $\frac{1}{|S|} \sum_{(t, i) \in S} |x_{ti} - y_{ti}|^2$ (m²)
+    between predicted and observed positions (or velocities, (m/s)²), over the observed samples
+    $S$: those with `mask` true, a boolean `(N,)` (particles) or `(T, N)` (samples); default
+    all. A sample outside $S$ does not enter the value or its gradient, whatever its value
+    (NaN included)."""
+    diff = predicted - observed
     if mask is None:
-        return jnp.mean(err)
-    w = jnp.asarray(mask, err.dtype)
-    return jnp.sum(err * w) / (err.shape[0] * jnp.sum(w))
+        return jnp.mean(jnp.sum(diff**2, axis=-1))
+    w = jnp.broadcast_to(jnp.asarray(mask), diff.shape[:-1])
+    diff = jnp.where(w[..., None], diff, 0.0)
+    err = jnp.sum(diff**2, axis=-1)  # (T, N)
+    return jnp.sum(err) / jnp.sum(w.astype(err.dtype))
 
 
 def trajectory_loss(
@@ -120,22 +187,23 @@ def trajectory_loss(
     scale = as_float(scale, "trajectory_loss: scale", sign="positive")
     ts = observed.ts
     t1 = simulate_kwargs.pop("t1", ts[-1])
+    _check_window(ts, simulate_kwargs.get("t0", 0.0), t1)
 
-    def one(system, p, x_obs, v_obs):
+    def one(system, p, x_obs, v_obs, mask):
         traj = simulate(system, p, t1=t1, saveat=ts, throw=False, **simulate_kwargs)
-        loss = squared_error(traj.x, x_obs, observed.mask)
+        loss = squared_error(traj.x, x_obs, mask)
         if v_obs is not None:
-            loss = loss + w_v * squared_error(traj.v, v_obs, observed.mask)
+            loss = loss + w_v * squared_error(traj.v, v_obs, mask)
         ok = traj.succeeded & jnp.isfinite(loss)
         return jnp.where(ok, loss, jnp.nan) / scale
 
     if not observed.batched:
         if particles is None:
-            return lambda model: one(*_split(model), observed.x, observed.v)
+            return lambda model: one(*_split(model), observed.x, observed.v, observed.mask)
         if not isinstance(particles, Particles):
             raise ValueError("trajectory_loss: for one observed trajectory pass one Particles (or None to train it)")
         _check_particles(particles, observed.x.shape[-2:], "particles")
-        return lambda system: one(system, particles, observed.x, observed.v)
+        return lambda system: one(system, particles, observed.x, observed.v, observed.mask)
 
     if isinstance(particles, Particles) or particles is None:
         raise ValueError(
@@ -155,14 +223,27 @@ def trajectory_loss(
     m0 = jnp.stack([p.m for p in particles])
 
     def batched(system):
-        def per(x, v, m, x_obs, v_obs):
+        def per(x, v, m, x_obs, v_obs, mask):
             p = eqx.tree_at(lambda q: (q.x, q.v, q.m), template, (x, v, m))
-            return one(system, p, x_obs, v_obs)
+            return one(system, p, x_obs, v_obs, mask)
 
         v_axis = None if observed.v is None else 0
-        return jnp.mean(jax.vmap(per, in_axes=(0, 0, 0, 0, v_axis))(x0, v0, m0, observed.x, observed.v))
+        mask = observed.mask
+        mask_axis = 0 if mask is not None and mask.ndim == 3 else None
+        return jnp.mean(jax.vmap(per, in_axes=(0, 0, 0, 0, v_axis, mask_axis))(x0, v0, m0, observed.x, observed.v, mask))
 
     return batched
+
+
+def _check_window(ts, t0, t1) -> None:
+    """The observation times must lie in the simulated window `[t0, t1]` (concrete values)."""
+    raw, lo, hi = concrete(ts), concrete(t0), concrete(t1)
+    if raw is None:
+        return
+    if lo is not None and raw[0] < lo:
+        raise ValueError(f"trajectory_loss: the first observation time {float(raw[0])} s is before t0 = {float(lo)} s")
+    if hi is not None and raw[-1] > hi:
+        raise ValueError(f"trajectory_loss: the last observation time {float(raw[-1])} s is after t1 = {float(hi)} s")
 
 
 def _split(model):
