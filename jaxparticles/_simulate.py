@@ -171,6 +171,12 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
     if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
         raise ValueError(f"simulate: solver must be a diffrax.AbstractSolver, got {type(solver).__name__}")
     contact = _contact_model(contact, solver)
+    if system.constraints and not isinstance(contact, SoftContact):
+        # Their velocity resets change a constrained particle's velocity alone; a reset that
+        # respects the constraints needs the constraint impulses solved with the impact's.
+        raise ValueError(f"simulate: contact={type(contact).__name__}() resets velocities without the hard constraints' "
+                         "impulses, so it does not support a system with constraints; use contact=SoftContact() "
+                         "(the default), or jaxparticles.Constraint penalty springs instead of HardConstraint")
     exact = isinstance(contact, ExactImpacts)
     if isinstance(contact, HardContact):
         solver = SymplecticEuler()  # (the hard step replaces it; kept for the checks below)

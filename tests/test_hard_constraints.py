@@ -254,6 +254,13 @@ def test_bad_constraints_raise_value_errors_naming_the_field():
         jp.System([gravity], constraints=[], constraint_solver="svd")
     with pytest.raises(ValueError, match="ProjectedSolver.iterations"):
         jp.ProjectedSolver(jp.SymplecticEuler(), iterations=0)
+    # The velocity-reset contact models do not solve the constraints' impulses: refused, not
+    # simulated with a reset that breaks the rods.
+    floor = jp.Plane(jnp.array([0.0, -1.0]), jnp.array([0.0, 1.0]))
+    rods = jp.System([gravity], colliders=[floor], constraints=[jp.HardConstraint(jp.Distance(1.0), jnp.array([0, 1]))])
+    for contact in (jp.HardContact(), jp.ExactImpacts()):
+        with pytest.raises(ValueError, match=f"contact={type(contact).__name__}.*constraints"):
+            jp.simulate(rods, jp.Particles(x), t1=0.1, dt=1e-3, contact=contact)
 
 
 def test_an_unconverged_multiplier_solve_is_a_failure_raised_or_returned():
