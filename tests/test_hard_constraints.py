@@ -160,9 +160,10 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     # Matrix-free least squares (LSMR) gives the same motion as the dense SVD.
     lsmr = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=rods, constraint_solver=lx.LSMR(rtol=1e-12, atol=1e-12))
     np.testing.assert_allclose(jp.simulate(lsmr, p, t1=1.0, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts).x, xs, atol=1e-8)
-    grad = jax.grad(lambda r: jnp.sum(jp.simulate(
-        eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p, t1=0.1, dt=1e-2, solver=diffrax.Tsit5()).x[-1]))(lengths[0])
-    assert np.isfinite(grad)
+    # Through the pseudo-inverse of the singular J W Jᵀ the gradient is finite, and it is the
+    # central difference (a rod made longer than its braces allow: least-squares motion).
+    final = lambda r: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p, t1=0.1, dt=1e-2).x[-1])
+    np.testing.assert_allclose(jax.grad(final)(lengths[0]), (final(lengths[0] + 1e-6) - final(lengths[0] - 1e-6)) / 2e-6, rtol=1e-6)
 
 
 def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
