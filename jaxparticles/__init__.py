@@ -25,7 +25,8 @@ from ._contact_model import (
     SoftContact as SoftContact,
 )
 from ._example_data import example_data as example_data
-from ._export import export_npz as export_npz, export_vtk as export_vtk, links as links
+from ._export import export_npz as export_npz, export_vtk as export_vtk
+from ._links import links as links
 from ._fit import FitResult as FitResult, fit as fit, trainable as trainable
 from ._observations import (
     Observations as Observations,

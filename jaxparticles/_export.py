@@ -14,25 +14,9 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from ._constraints import HardConstraint
-from ._forces.constraint import Constraint
-from ._forces.grid_springs import GridSprings
-from ._forces.springs import Springs
+from ._links import links
 from ._particles import Particles
 from ._trajectory import Trajectory
-
-
-def links(system) -> np.ndarray:
-    """Particle pairs `(S, 2)` joined in `system`: every spring (`Springs`, `GridSprings`),
-    then every two-particle `Constraint` and `HardConstraint` (rods, pins between particles);
-    `(0, 2)` for none."""
-    if system is None:
-        return np.zeros((0, 2), int)
-    pairs = [np.asarray(f.pairs) for f in system.forces if isinstance(f, (Springs, GridSprings))]
-    for c in (*system.forces, *system.constraints):
-        if isinstance(c, (Constraint, HardConstraint)) and np.shape(c.indices)[-1] == 2:
-            pairs.append(np.asarray(c.indices).reshape(-1, 2))
-    return np.concatenate(pairs).astype(int) if pairs else np.zeros((0, 2), int)
 
 
 def _check(traj, system, particles, who):

@@ -119,7 +119,7 @@ class InteractiveSimulation:
     - `axes`: which two coordinates are shown, default `(0, d - 1)` (x–y in 2-D, x–z in 3-D:
         "down" is the last axis); in 3-D the hidden coordinate of the anchor follows the particle.
     - `figure`: an existing figure to draw into (default: a new one).
-    - `max_lines`: at most this many springs are drawn, the first ones (for the scenes' cloth,
+    - `max_lines`: at most this many links (springs, rods) are drawn, the first ones (for the scenes' cloth,
         the structural springs): drawing is what limits the frame rate. Default 2000.
     - `solver`: the solver of every frame's `jp.simulate`; default `None` (symplectic Euler).
         An implicit one ([`jaxparticles.ImplicitEuler`][]) takes steps far beyond the explicit
@@ -164,7 +164,7 @@ class InteractiveSimulation:
         self.figure = figure if figure is not None else plt.figure(figsize=(6, 6))
         self.ax = self.figure.add_subplot()
         x = np.asarray(particles.x)
-        self._pairs = viz.spring_pairs(system)[:max_lines]
+        self._pairs = viz.links(system)[:max_lines]
         lo, hi = viz.limits(x[None][..., list(self.axes_shown)], margin=0.5)
         viz.draw_colliders(self.ax, self._view_system(), lo, hi)
         self.points, self.lines = viz.plot_frame(self.ax, x[:, list(self.axes_shown)], self._pairs)

@@ -12,8 +12,9 @@ viz.plot_energy(traj, system)                         # kinetic, potential, tota
 viz.animate(traj, system, "rope.gif")                 # or "rope.mp4" (imageio-ffmpeg)
 ```
 
-2-D trajectories are drawn in the plane of their two axes, 3-D ones on 3-D axes. Springs are
-drawn for every force with particle `pairs` (`Springs`, `GridSprings`), colliders (`Plane`,
+2-D trajectories are drawn in the plane of their two axes, 3-D ones on 3-D axes. Links are
+drawn for every spring (`Springs`, `GridSprings`) and two-particle constraint (`Constraint`,
+`HardConstraint`: rods), colliders (`Plane`,
 `Sphere`, `Box`; in 2-D also `SDF`, as its zero contour) in grey.
 """
 
@@ -24,10 +25,9 @@ import pathlib
 import numpy as np
 
 from ._colliders.shapes import SDF, Box, Plane, Sphere
-from ._forces.grid_springs import GridSprings
-from ._forces.springs import Springs
+from ._links import links, spring_pairs
 
-__all__ = ["plot_frame", "plot_trajectory", "plot_energy", "animate", "energies", "spring_pairs"]
+__all__ = ["plot_frame", "plot_trajectory", "plot_energy", "animate", "energies", "spring_pairs", "links"]
 
 
 def _pyplot():
@@ -36,15 +36,6 @@ def _pyplot():
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError('jaxparticles.viz needs matplotlib: pip install "jaxparticles[viz]"') from e
     return plt
-
-
-def spring_pairs(system) -> np.ndarray:
-    """Every spring of `system` as particle index pairs `(S, 2)` (an empty `(0, 2)` array
-    without springs)."""
-    if system is None:
-        return np.zeros((0, 2), int)
-    pairs = [np.asarray(f.pairs) for f in system.forces if isinstance(f, (Springs, GridSprings))]
-    return np.concatenate(pairs) if pairs else np.zeros((0, 2), int)
 
 
 def _positions(traj_or_x, frame):
@@ -175,7 +166,7 @@ def plot_trajectory(traj, system=None, frame: int = -1, *, ax=None, trail: bool 
     fig, ax = _new_axes(x.shape[1], ax)
     lo, hi = limits(x_all)
     draw_colliders(ax, system, lo, hi)
-    plot_frame(ax, x, spring_pairs(system))
+    plot_frame(ax, x, links(system))
     if trail:
         upto = x_all[: (frame % len(x_all)) + 1]
         for i in range(x.shape[0]):
@@ -283,7 +274,7 @@ def animate(traj, system=None, path: str | pathlib.Path | None = None, *, fps: i
         else:
             raise ValueError(f"viz.animate: path must end in .gif or .mp4, got {path.name!r}")
     frames = list(range(0, len(x_all), stride))
-    pairs = spring_pairs(system)
+    pairs = links(system)
     fig, ax = _new_axes(x_all.shape[2], None)
     lo, hi = limits(x_all)
     draw_colliders(ax, system, lo, hi)
