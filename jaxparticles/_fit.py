@@ -102,11 +102,16 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     else:  # a first-order optimiser (Adam, SGD, ...)
         value_and_grad = lambda th, state: jax.value_and_grad(objective)(th)
 
+    # Strongly typed iterates: optax's initial state holds weakly typed scalars that its updates
+    # return strongly typed, which would make `step` compile three times (once per new type).
+    theta, state = _strong(theta), _strong(state)
+
     @jax.jit
     def step(th, state):
         value, grad = value_and_grad(th, state=state)
-        updates, state = optimizer.update(grad, state, th, value=value, grad=grad, value_fn=objective)
-        return optax.apply_updates(th, updates), state, value
+        updates, new_state = optimizer.update(grad, state, th, value=value, grad=grad, value_fn=objective)
+        # The same types out as in, so that every step runs the one compiled program.
+        return _like(optax.apply_updates(th, updates), th), _like(new_state, state), value
 
     bar = _progress_bar(progress, steps)
     if bar is not None and start:
@@ -124,6 +129,16 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         bar.close()
     stacked = jtu.tree_map(lambda *a: jnp.stack(a), *history)
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
+
+
+def _strong(tree):
+    """`tree` with its array leaves strongly typed (weak types dropped, dtypes kept)."""
+    return jtu.tree_map(lambda a: jax.lax.convert_element_type(a, a.dtype) if eqx.is_array(a) else a, tree)
+
+
+def _like(tree, like):
+    """`tree`'s array leaves cast to the dtypes of `like`'s, strongly typed."""
+    return jtu.tree_map(lambda a, b: jax.lax.convert_element_type(a, b.dtype) if eqx.is_array(b) else a, tree, like)
 
 
 def _save_checkpoint(path, theta0, theta, state, losses, history) -> None:
