@@ -9,10 +9,15 @@ $$J W J^\top \lambda = -\dot J \dot x - J W Q - k_s C - k_d \dot C,$$
 
 and the constraint force $\hat Q = J^\top \lambda$ added to the applied forces $Q$ makes
 $\ddot C = -k_s C - k_d \dot C$: $C = 0$ is held, and drift from it decays. Everything comes from
-$C$ by automatic differentiation: $J v$ and $\dot J \dot x$ by `jax.jvp` (the latter is the second
-directional derivative of $C$ along $\dot x$), $J^\top \lambda$ by `jax.vjp`, so $J W J^\top$ is
-applied matrix-free, or formed densely with `jax.jacfwd` for a few constraints.
+$C$ by automatic differentiation: $C$ is linearised once per evaluation (`jax.linearize`), and
+$J v$, $J^\top \lambda$ (`jax.linear_transpose`) and, for a few constraints, the dense $J$ (its
+columns $J e_j$) all reuse that one linearisation, so $J W J^\top$ is applied matrix-free or
+formed densely; $\dot J \dot x$ is the second directional derivative of $C$ along $\dot x$
+(nested `jax.jvp`).
 """
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -149,57 +154,74 @@ def solver_for(solver, n: int, dtype) -> lx.AbstractLinearSolver:
 _DENSE = (lx.SVD, lx.QR, lx.LU, lx.Cholesky)
 
 
-def _solve(constraints, solver, x, w, rhs, J=None):
-    """`(J W Jᵀ)⁻¹ rhs` at positions `x` (a least-squares, minimum-norm solution for redundant
-    constraints with a dense solver), with `J` the constraints' Jacobian at `x` (a
-    `jax.linearize` product, if the caller has one)."""
-    C = lambda y: _stacked(constraints, y)
-    n = rhs.shape[0]
-    solver = solver_for(solver, n, x.dtype)
-    tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+class _Linearised(NamedTuple):
+    """The stacked constraints at positions `x`, linearised once (`jax.linearize`), so that
+    every product with `J` and `Jᵀ` reuses one trace of the behaviour functions."""
+
+    c: Array  # C(x), (n_c,)
+    J: Callable  # u (N, d) -> J u (n_c,)
+    JT: Callable  # λ (n_c,) -> Jᵀ λ (N, d)
+    solver: lx.AbstractLinearSolver
+    matrix: Array | None  # J as a dense (n_c, N d) matrix, for a dense solver; else None
+
+
+def _linearise(constraints, solver, x) -> _Linearised:
+    """`C`, `J` and `Jᵀ` at `x`; with a dense solver (the default for up to `DENSE_LIMIT` scalar
+    constraints) `J` is formed as a matrix from the linearisation's columns."""
+    c, J = jax.linearize(lambda y: _stacked(constraints, y), x)
+    solver = solver_for(solver, c.shape[0], x.dtype)
     if isinstance(solver, _DENSE):
-        Jm = jax.jacfwd(C)(x).reshape(n, -1)
+        basis = jnp.eye(x.size, dtype=x.dtype).reshape(x.size, *x.shape)
+        Jm = jax.vmap(J)(basis).T  # (n_c, N d): column j is J e_j
+        return _Linearised(c, lambda u: Jm @ jnp.ravel(u), lambda lam: (Jm.T @ lam).reshape(x.shape), solver, Jm)
+    transpose = jax.linear_transpose(J, x)
+    return _Linearised(c, J, lambda lam: transpose(lam)[0], solver, None)
+
+
+def _solve(lin: _Linearised, x, w, rhs):
+    """`(J W Jᵀ)⁻¹ rhs` with `J` linearised at positions `x` (a least-squares, minimum-norm
+    solution for redundant constraints with a dense solver)."""
+    n = rhs.shape[0]
+    tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+    if lin.matrix is not None:
+        Jm = lin.matrix
         operator = lx.MatrixLinearOperator((Jm * jnp.repeat(w, x.shape[1])[None, :]) @ Jm.T, tags)
     else:
-        if J is None:
-            _, J = jax.linearize(C, x)
-        JT = jax.linear_transpose(J, x)
-        operator = lx.FunctionLinearOperator(lambda lam: J(w[:, None] * JT(lam)[0]),
+        operator = lx.FunctionLinearOperator(lambda lam: lin.J(w[:, None] * lin.JT(lam)),
                                              jax.ShapeDtypeStruct((n,), x.dtype), tags)
     # Scaled to a largest entry of 1 (the tolerances are then relative); no derivative flows
     # through the scale: the solution does not depend on it.
     scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs)))
     scale = jnp.where(scale > 0, scale, 1.0)
-    sol = lx.linear_solve(operator, rhs / scale, solver, throw=False)
+    sol = lx.linear_solve(operator, rhs / scale, lin.solver, throw=False)
     # A solve that failed (unconverged, or non-finite from a blown-up state) gives NaN, so that
     # the state becomes non-finite: the one failure every driver raises, or returns with
     # throw=False.
     return jnp.where(sol.result == lx.RESULTS.successful, sol.value * scale, jnp.nan)
 
 
-def _transposed(constraints, x, lam):
-    """`Jᵀ λ` `(N, d)`."""
-    _, vjp = jax.vjp(lambda y: _stacked(constraints, y), x)
-    return vjp(lam)[0]
+def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
+    C = lambda y: _stacked(constraints, y)
+    lin = _linearise(constraints, solver, x)
+    c_dot = lin.J(v)
+    jdot_v = jax.jvp(lambda y: jax.jvp(C, (y,), (v,))[1], (x,), (v,))[1]  # d/dt (J) v, along v
+    gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, _shapes(constraints, x))]
+    ks, kd = (jnp.concatenate(g) for g in zip(*gains))
+    b = -jdot_v - lin.J(w[:, None] * f) - ks * lin.c - kd * c_dot
+    return _solve(lin, x, w, b), lin
 
 
 def multipliers(constraints, solver, x, v, f, w) -> Float[Array, " n_c"]:
     r"""The Lagrange multipliers $\lambda$ `(n_c,)` for positions `x`, velocities `v`, applied
     forces `f` `(N, d)` (N) and inverse masses `w` `(N,)` (1/kg, zero on pinned particles); see
     the module docstring. `solver`: a lineax solver, or `None` for `solver_for`'s default."""
-    C = lambda y: _stacked(constraints, y)
-    c, J = jax.linearize(C, x)
-    c_dot = J(v)
-    jdot_v = jax.jvp(lambda y: jax.jvp(C, (y,), (v,))[1], (x,), (v,))[1]  # d/dt (J) v, along v
-    gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, _shapes(constraints, x))]
-    ks, kd = (jnp.concatenate(g) for g in zip(*gains))
-    b = -jdot_v - J(w[:, None] * f) - ks * c - kd * c_dot
-    return _solve(constraints, solver, x, w, b, J)
+    return _multipliers(constraints, solver, x, v, f, w)[0]
 
 
 def constraint_force(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
     r"""The constraint force $\hat Q = J^\top \lambda$ `(N, d)` (N); see `multipliers`."""
-    return _transposed(constraints, x, multipliers(constraints, solver, x, v, f, w))
+    lam, lin = _multipliers(constraints, solver, x, v, f, w)
+    return lin.JT(lam)
 
 
 def project(constraints, solver, x, v, w, iterations: int):
@@ -208,13 +230,11 @@ def project(constraints, solver, x, v, w, iterations: int):
     $x \leftarrow x - W J^\top (J W J^\top)^{-1} C(x)$ (quadratically convergent from a
     step's small drift), then $v \leftarrow v - W J^\top (J W J^\top)^{-1} J v$ at the new
     positions. Pinned particles (`w = 0`) do not move. Differentiable (the steps are unrolled)."""
-    C = lambda y: _stacked(constraints, y)
     for _ in range(iterations):
-        mu = _solve(constraints, solver, x, w, C(x))
-        x = x - w[:, None] * _transposed(constraints, x, mu)
-    c_dot = jax.jvp(C, (x,), (v,))[1]
-    nu = _solve(constraints, solver, x, w, c_dot)
-    return x, v - w[:, None] * _transposed(constraints, x, nu)
+        lin = _linearise(constraints, solver, x)
+        x = x - w[:, None] * lin.JT(_solve(lin, x, w, lin.c))
+    lin = _linearise(constraints, solver, x)
+    return x, v - w[:, None] * lin.JT(_solve(lin, x, w, lin.J(v)))
 
 
 def split(constraints, x, lam) -> tuple:
