@@ -14,12 +14,18 @@ most 2000 steps (Tsit5: 300 stable steps, at most 0.02 s) and scaled to one seco
 per step is steady).
 Each forward time is the best of 3 calls; then the gradient of a loss of the final positions
 with respect to (stiffness, damping), its time (scaled the same way for explicit rows) and
-XLA's peak memory of the compiled gradient of the whole second. `diffrax.Kvaerno5` is not run:
-its dense Jacobian of the 24 576 unknowns is 2.4 GB in float32, factorised at about 10^13
-operations per step.
+XLA's peak memory of the compiled gradient of the whole second.
+
+`diffrax.Kvaerno5` (PID rtol 1e-3, atol 1e-6, from dt = 1/240 s; timed over 0.1 s and scaled)
+runs on cloths of side at most 16 only (`--side 8`, `--side 16`), and in float64: in float32
+its chord iterations do not converge at large steps on this cloth, and its steps fall to about
+1e-6 s. It forms the dense Jacobian of all `n = 6 side^2` unknowns and LU-factorises it: `n^2`
+floats and about `n^3 / 3` operations per factorisation. At side 64 that is 4.8 GB in float64
+and about 5 10^12 operations per factorisation.
 
     python benchmarks/stiff_cloth.py                      # k = 1e3 1e4 1e5 1e6, side 64
     python benchmarks/stiff_cloth.py --side 32 --ks 1e5   # a smaller, quicker run
+    python benchmarks/stiff_cloth.py --side 8             # with diffrax.Kvaerno5 rows
 """
 
 import argparse
@@ -39,6 +45,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experim
 from _timing import best_time, peak_mib
 
 MASS, DAMPING, T1 = 0.5, 0.01, 1.0
+# diffrax.Kvaerno5's dense Jacobian: run on cloths up to this side.
+KVAERNO_MAX_SIDE = 16
 
 
 def cloth(side, k):
@@ -121,16 +129,23 @@ def main(argv=None):
             ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 1 / 60, T1, None),
             ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 1 / 240, T1, None),
         ]
+        if args.side <= KVAERNO_MAX_SIDE:
+            rows.append(("diffrax.Kvaerno5 (float64), PID", diffrax.Kvaerno5(), 1 / 240, min(T1, 0.1),
+                         diffrax.PIDController(rtol=1e-3, atol=1e-6)))
         results, best_explicit = [], np.inf
         for name, solver, dt, window, controller in rows:
             t = time.perf_counter()
-            fwd, g, mib, ok = measure(p, system, solver, dt, window, controller)
+            if "float64" in name:
+                with jax.enable_x64(True):
+                    fwd, g, mib, ok = measure(*cloth(args.side, k), solver, dt, window, controller)
+            else:
+                fwd, g, mib, ok = measure(p, system, solver, dt, window, controller)
             results.append((name, dt, fwd, g, mib, ok))
-            if "Implicit" not in name and ok:
+            if "Implicit" not in name and "Kvaerno" not in name and ok:
                 best_explicit = min(best_explicit, fwd)
             print(f"  ({name} at dt={dt:.3g}: measured in {time.perf_counter() - t:.0f} s)", file=sys.stderr)
         for name, dt, fwd, g, mib, ok in results:
-            speedup = f"{best_explicit / fwd:8.1f}x faster" if "Implicit" in name and ok else ""
+            speedup = f"{best_explicit / fwd:8.1f}x faster" if ("Implicit" in name or "Kvaerno" in name) and ok else ""
             status = "" if ok else "   FAILED (non-finite or unconverged)"
             print(f"{k:8.0e}  {name:<34} {dt:9.2e} {fwd:12.3f} {g:13.3f} {g / fwd:9.2f} {mib:9.1f}  {speedup}{status}")
         print(f"{'':8}  (symplectic Euler's largest stable step: {dt_max:.3e} s)")
