@@ -11,7 +11,7 @@ and the constraint force $\hat Q = J^\top \lambda$ added to the applied forces $
 $\ddot C = -k_s C - k_d \dot C$: $C = 0$ is held, and drift from it decays. Everything comes from
 $C$ by automatic differentiation: $C$ is linearised once per evaluation (`jax.linearize`), and
 $J v$, $J^\top \lambda$ (`jax.linear_transpose`) and, for a few constraints, the dense $J$ (its
-columns $J e_j$) all reuse that one linearisation, so $J W J^\top$ is applied matrix-free or
+rows $J^\top e_i$) all reuse that one linearisation, so $J W J^\top$ is applied matrix-free or
 formed densely; $\dot J \dot x$ is the second directional derivative of $C$ along $\dot x$
 (nested `jax.jvp`).
 """
@@ -130,9 +130,13 @@ class HardConstraint(eqx.Module):
         return expand(self.stiffness), expand(self.damping)
 
 
-def _stacked(constraints, x):
-    """`C(x)`: every constraint's values, flattened and concatenated, `(n_c,)`."""
-    return jnp.concatenate([jnp.ravel(h.values(x)) for h in constraints])
+def _stacked(constraints, x, shapes=None):
+    """`C(x)`: every constraint's values, flattened and concatenated, `(n_c,)`; their shapes
+    (static) are written into the list `shapes` if one is given."""
+    values = [h.values(x) for h in constraints]
+    if shapes is not None:
+        shapes[:] = [jnp.shape(c) for c in values]
+    return jnp.concatenate([jnp.ravel(c) for c in values])
 
 
 def _shapes(constraints, x) -> list[tuple]:
@@ -159,6 +163,7 @@ class _Linearised(NamedTuple):
     every product with `J` and `Jᵀ` reuses one trace of the behaviour functions."""
 
     c: Array  # C(x), (n_c,)
+    shapes: list  # each constraint object's `values` shape
     J: Callable  # u (N, d) -> J u (n_c,)
     JT: Callable  # λ (n_c,) -> Jᵀ λ (N, d)
     solver: lx.AbstractLinearSolver
@@ -167,15 +172,18 @@ class _Linearised(NamedTuple):
 
 def _linearise(constraints, solver, x) -> _Linearised:
     """`C`, `J` and `Jᵀ` at `x`; with a dense solver (the default for up to `DENSE_LIMIT` scalar
-    constraints) `J` is formed as a matrix from the linearisation's columns."""
-    c, J = jax.linearize(lambda y: _stacked(constraints, y), x)
+    constraints) `J` is formed as a matrix, row by row from `Jᵀ` (`n_c` products: at most
+    `DENSE_LIMIT`, however many particles there are)."""
+    shapes = []  # recorded while linearize traces C
+    c, J = jax.linearize(lambda y: _stacked(constraints, y, shapes), x)
+    transpose = jax.linear_transpose(J, x)
+    JT = lambda lam: transpose(lam)[0]
     solver = solver_for(solver, c.shape[0], x.dtype)
     if isinstance(solver, _DENSE):
-        basis = jnp.eye(x.size, dtype=x.dtype).reshape(x.size, *x.shape)
-        Jm = jax.vmap(J)(basis).T  # (n_c, N d): column j is J e_j
-        return _Linearised(c, lambda u: Jm @ jnp.ravel(u), lambda lam: (Jm.T @ lam).reshape(x.shape), solver, Jm)
-    transpose = jax.linear_transpose(J, x)
-    return _Linearised(c, J, lambda lam: transpose(lam)[0], solver, None)
+        Jm = jax.vmap(JT)(jnp.eye(c.shape[0], dtype=x.dtype)).reshape(c.shape[0], -1)  # row i is Jᵀ e_i
+        return _Linearised(c, shapes, lambda u: Jm @ jnp.ravel(u), lambda lam: (Jm.T @ lam).reshape(x.shape),
+                           solver, Jm)
+    return _Linearised(c, shapes, J, JT, solver, None)
 
 
 def _solve(lin: _Linearised, x, w, rhs):
@@ -205,7 +213,7 @@ def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
     lin = _linearise(constraints, solver, x)
     c_dot = lin.J(v)
     jdot_v = jax.jvp(lambda y: jax.jvp(C, (y,), (v,))[1], (x,), (v,))[1]  # d/dt (J) v, along v
-    gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, _shapes(constraints, x))]
+    gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, lin.shapes)]
     ks, kd = (jnp.concatenate(g) for g in zip(*gains))
     b = -jdot_v - lin.J(w[:, None] * f) - ks * lin.c - kd * c_dot
     return _solve(lin, x, w, b), lin

@@ -104,7 +104,7 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
 
     # Strongly typed iterates: optax's initial state holds weakly typed scalars that its updates
     # return strongly typed, which would make `step` compile three times (once per new type).
-    theta, state = _strong(theta), _strong(state)
+    theta, state = _like(theta, theta), _like(state, state)
 
     @jax.jit
     def step(th, state):
@@ -131,13 +131,9 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     return FitResult(model=to_model(theta), losses=jnp.stack(losses), history=stacked)
 
 
-def _strong(tree):
-    """`tree` with its array leaves strongly typed (weak types dropped, dtypes kept)."""
-    return jtu.tree_map(lambda a: jax.lax.convert_element_type(a, a.dtype) if eqx.is_array(a) else a, tree)
-
-
 def _like(tree, like):
-    """`tree`'s array leaves cast to the dtypes of `like`'s, strongly typed."""
+    """`tree`'s array leaves cast to the dtypes of `like`'s, strongly typed (`_like(t, t)`
+    drops `t`'s weak types)."""
     return jtu.tree_map(lambda a, b: jax.lax.convert_element_type(a, b.dtype) if eqx.is_array(b) else a, tree, like)
 
 

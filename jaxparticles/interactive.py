@@ -119,8 +119,9 @@ class InteractiveSimulation:
     - `axes`: which two coordinates are shown, default `(0, d - 1)` (x–y in 2-D, x–z in 3-D:
         "down" is the last axis); in 3-D the hidden coordinate of the anchor follows the particle.
     - `figure`: an existing figure to draw into (default: a new one).
-    - `max_lines`: at most this many links (springs, rods) are drawn, the first ones (for the scenes' cloth,
-        the structural springs): drawing is what limits the frame rate. Default 2000.
+    - `max_lines`: at most this many links (springs, rods) are drawn, the first ones (for the
+        scenes' cloth, the structural springs): drawing is what limits the frame rate. Default
+        2000.
     - `solver`: the solver of every frame's `jp.simulate`; default `None` (symplectic Euler).
         An implicit one ([`jaxparticles.ImplicitEuler`][]) takes steps far beyond the explicit
         limit; the mouse spring is then in its linearisation too.
