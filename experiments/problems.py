@@ -55,9 +55,11 @@ def measured_order(solver, dt0, t1=1.0, levels=4):
     p, system = convergence_problem()
     ref = convergence_reference(t1)
     dts = dt0 / 2.0 ** np.arange(levels)
+    # dt as an array and one step budget for every level: one compiled program for all of them.
+    max_steps = int(np.ceil(t1 / dts[-1] * (1 + 1e-6))) + 1
     errs = []
     for dt in dts:
-        traj = jp.simulate(system, p, t1=t1, dt=float(dt), solver=solver)
+        traj = jp.simulate(system, p, t1=t1, dt=jnp.asarray(dt), solver=solver, max_steps=max_steps)
         errs.append(float(np.max(np.abs(np.concatenate([traj.x[-1] - ref.x[-1], traj.v[-1] - ref.v[-1]])))))
     errs = np.asarray(errs)
     keep = errs > 1e-12

@@ -157,7 +157,8 @@ class _Setup(NamedTuple):
     max_steps: int
     saveat: diffrax.SaveAt
     ts: jax.Array | None  # the save times, for the segmented solves (None: t1 only)
-    n: float | None  # (t1 - t0)/dt for fixed steps with concrete times
+    n: float | None  # (t1 - t0)/dt for chunks between rebuilds (None otherwise: kept out of the
+    # compiled program's static part, so that a new traced dt or t1 with the same max_steps reuses it)
     contact: AbstractContactModel
     rebuild_every: int | None
     neighbors: bool  # whether the system holds neighbour lists
@@ -234,6 +235,7 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
     max_steps = int(max_steps)
     adjoint = _checkpointed_adjoint(adjoint, given_adjoint, steps, max_steps, 2 * x0.size * x0.dtype.itemsize)
     saveat, ts = _saveat(saveat, t0, t1, x0.dtype, segmented=exact or rebuild_every is not None)
+    n = n if rebuild_every is not None else None
     return _Setup(x0, t0, t1, dt, solver, controller, adjoint, max_steps, saveat, ts, n, contact, rebuild_every, neighbors)
 
 
