@@ -32,3 +32,16 @@ def central_difference(fn, x, eps):
         e[idx] = eps[idx]
         g[idx] = (float(fn(x + e)) - float(fn(x - e))) / (2 * eps[idx])
     return g
+
+
+def value_and_derivative(loss, argnums=0, forward=False):
+    """`loss` and its derivative as one jitted function returning `(value, derivative)`:
+    `jax.value_and_grad`, or with `forward` `jax.jacfwd` carrying the value as its auxiliary
+    output. A test's finite differences evaluate this same compiled program's values, so the
+    derivative and the differences it is checked against cost one compilation, not two."""
+    import jax
+
+    if forward:
+        with_value = jax.jacfwd(lambda *a: (loss(*a), loss(*a)), argnums=argnums, has_aux=True)
+        return jax.jit(lambda *a: tuple(reversed(with_value(*a))))
+    return jax.jit(jax.value_and_grad(loss, argnums=argnums))

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
+from helpers import value_and_derivative
 
 G = 9.81
 
@@ -39,13 +40,11 @@ def test_impact_time_derivatives_match_closed_form(x64):
     # t_1 = sqrt(2h/g): dt_1/dh = 1/sqrt(2gh), dt_1/dg = -sqrt(2h/g^3)/2; and through the reset,
     # t_2 = t_1 + 2 k_r sqrt(2gh)/g: dt_2/dk_r = 2 sqrt(2gh)/g.
     h, kr, g = 1.0, 0.7, G
-    first = lambda h, kr, g: _run(h, kr, g, throw=False).impacts[0]
-    second = lambda h, kr, g: _run(h, kr, g, throw=False).impacts[1]
-    dh, dkr, dg = jax.grad(first, argnums=(0, 1, 2))(h, kr, g)
+    first_two = lambda h, kr, g: _run(h, kr, g, throw=False).impacts[:2]
+    (dh, dh2), (dkr, dkr2), (dg, _) = jax.jit(jax.jacrev(first_two, argnums=(0, 1, 2)))(h, kr, g)
     np.testing.assert_allclose(dh, 1 / np.sqrt(2 * g * h), rtol=1e-8)
     np.testing.assert_allclose(dg, -0.5 * np.sqrt(2 * h / g**3), rtol=1e-8)
     np.testing.assert_allclose(dkr, 0.0, atol=1e-12)
-    dh2, dkr2, _ = jax.grad(second, argnums=(0, 1, 2))(h, kr, g)
     np.testing.assert_allclose(dh2, (1 + 2 * kr) / np.sqrt(2 * g * h), rtol=1e-8)
     np.testing.assert_allclose(dkr2, 2 * np.sqrt(2 * g * h) / g, rtol=1e-8)
 
@@ -56,8 +55,9 @@ def test_exact_gradients_match_finite_differences(x64):
         traj = _run(theta[0], theta[1], theta[2], saveat=jnp.array([1.3, 1.9]), throw=False)
         return jnp.sum(traj.x[..., 1] ** 2) + jnp.sum(traj.v[..., 1])
     theta = jnp.array([1.0, 0.7, G])
-    grad = jax.grad(f)(theta)
-    fd = np.array([(f(theta + e) - f(theta - e)) / 2e-6 for e in np.eye(3) * 1e-6])
+    both = value_and_derivative(f)
+    grad = both(theta)[1]
+    fd = np.array([(both(theta + e)[0] - both(theta - e)[0]) / 2e-6 for e in np.eye(3) * 1e-6])
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
 
 

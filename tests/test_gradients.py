@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
-from helpers import central_difference
+from helpers import central_difference, value_and_derivative
 
 TS = jnp.linspace(0.1, 1.0, 10)
 
@@ -34,10 +34,10 @@ def _args():
                          ids=["symplectic_euler", "velocity_verlet", "tsit5"])
 def test_gradient_matches_finite_differences(x64, solver):
     args = _args()
-    f = jax.jit(lambda *a: _loss(*a, solver))
-    grads = jax.grad(f, argnums=range(5))(*args)
+    both = value_and_derivative(lambda *a: _loss(*a, solver), argnums=tuple(range(5)))
+    grads = both(*args)[1]
     for wrt, name in enumerate(["stiffness", "damping", "mass", "x0", "v0"]):
-        fd = central_difference(lambda a: f(*args[:wrt], a, *args[wrt + 1 :]), args[wrt], eps=1e-6)
+        fd = central_difference(lambda a: both(*args[:wrt], a, *args[wrt + 1 :])[0], args[wrt], eps=1e-6)
         assert np.all(np.isfinite(grads[wrt])), name
         np.testing.assert_allclose(grads[wrt], fd, rtol=1e-6, atol=1e-8 * np.max(np.abs(fd)), err_msg=name)
 
@@ -48,12 +48,13 @@ def test_jit_vmap_grad_through_simulate():
     loss = lambda k: _loss(k * jnp.ones(4), *args[1:], jp.VelocityVerlet())
     ks = jnp.array([30.0, 45.0, 60.0])
     batched = jax.jit(jax.vmap(jax.value_and_grad(loss)))(ks)
+    unbatched = value_and_derivative(loss)
     for i, k in enumerate(ks):
-        value, grad = jax.value_and_grad(loss)(k)
+        value, grad = unbatched(k)
         np.testing.assert_allclose(batched[0][i], value, rtol=1e-5)
         np.testing.assert_allclose(batched[1][i], grad, rtol=1e-4)
     # and the same derivative by finite differences of the float32 losses, at float32 precision
-    fd = (loss(ks[1] + 0.5) - loss(ks[1] - 0.5)) / 1.0
+    fd = (unbatched(ks[1] + 0.5)[0] - unbatched(ks[1] - 0.5)[0]) / 1.0
     np.testing.assert_allclose(batched[1][1], fd, rtol=2e-2)
 
 
@@ -61,11 +62,12 @@ def test_gradient_wrt_whole_system_pytree(x64):
     # eqx.filter_grad with respect to the System itself: every float leaf gets its derivative.
     p, system = jp.scenes.rope(n=5, stiffness=80.0, damping=0.5, drag=0.1)
 
-    @jax.jit
-    def loss(sys):
+    def value(sys):
         return jnp.sum(jp.simulate(sys, p, t1=0.5, dt=5e-3, solver=jp.VelocityVerlet()).x[-1, :, 1])
 
-    g = eqx.filter_grad(loss)(system)
+    both = eqx.filter_jit(eqx.filter_value_and_grad(value))
+    loss = lambda sys: both(sys)[0]
+    g = both(system)[1]
     for where, step in [(lambda s: s.forces[1].stiffness, 1e-4), (lambda s: s.forces[1].damping, 1e-6),
                         (lambda s: s.forces[2].k, 1e-6), (lambda s: s.forces[0].g, jnp.array([0.0, 1e-5]))]:
         shifted = lambda e: eqx.tree_at(where, system, where(system) + e)
@@ -89,9 +91,9 @@ def test_every_adjoint_matches_finite_differences(x64, adjoint):
         return jnp.sum(traj.x[..., 1] ** 2)
 
     theta = jnp.array([80.0, 0.5])
-    derivative = jax.jacfwd if adjoint == "forward" else jax.grad
-    grad = jax.jit(derivative(lambda t: loss(t, adj)))(theta)
-    fd = central_difference(jax.jit(lambda t: loss(t, diffrax.RecursiveCheckpointAdjoint())), theta, eps=1e-5)
+    both = value_and_derivative(lambda t: loss(t, adj), forward=adjoint == "forward")
+    grad = both(theta)[1]
+    fd = central_difference(lambda t: both(t)[0], theta, eps=1e-5)
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
 
 

@@ -14,6 +14,7 @@ from scipy.integrate import solve_ivp
 from scipy.special import ellipk
 
 import jaxparticles as jp
+from helpers import value_and_derivative
 
 G = 9.81
 
@@ -162,8 +163,10 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     np.testing.assert_allclose(jp.simulate(lsmr, p, t1=1.0, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts).x, xs, atol=1e-8)
     # Through the pseudo-inverse of the singular J W Jᵀ the gradient is finite, and it is the
     # central difference (a rod made longer than its braces allow: least-squares motion).
-    final = lambda r: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p, t1=0.1, dt=1e-2).x[-1])
-    np.testing.assert_allclose(jax.grad(final)(lengths[0]), (final(lengths[0] + 1e-6) - final(lengths[0] - 1e-6)) / 2e-6, rtol=1e-6)
+    final = value_and_derivative(lambda r: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p,
+                                                                   t1=0.1, dt=1e-2).x[-1]))
+    r = jnp.asarray(lengths[0])
+    np.testing.assert_allclose(final(r)[1], (final(r + 1e-6)[0] - final(r - 1e-6)[0]) / 2e-6, rtol=1e-6)
 
 
 def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
@@ -214,13 +217,14 @@ def test_gradients_match_central_differences(x64):
     # Rod length, bob mass (drag makes the motion depend on it) and initial velocity, through
     # the multipliers' dense solve (lineax's implicit rule), with the system built inside jit.
     params = (jnp.array(0.9), jnp.array(0.3), jnp.array([0.4, 0.3]))
-    grads = jax.jit(jax.grad(_swing_loss))(params)
+    both = value_and_derivative(_swing_loss)
+    grads = both(params)[1]
     # Batched over two initial velocities with vmap: the first equals the unbatched gradient.
     batched = jax.jit(jax.vmap(jax.grad(_swing_loss), in_axes=((None, None, 0),)))(
         (params[0], params[1], jnp.stack([params[2], -params[2]])))
     for a, b in zip(batched, grads):
         np.testing.assert_allclose(a[0], b, rtol=1e-12)
-    f = jax.jit(_swing_loss)
+    f = lambda params: both(params)[0]
     for i, e in ((0, 1e-3), (1, 1e-3)):
         at = lambda s: float(f(tuple(q + s * e if j == i else q for j, q in enumerate(params))))
         np.testing.assert_allclose(grads[i], (-at(2) + 8 * at(1) - 8 * at(-1) + at(-2)) / (12 * e), rtol=1e-6)

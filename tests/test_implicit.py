@@ -241,13 +241,17 @@ def test_pinned_particles_stay_exactly_put_and_coincident_particles_stay_finite(
     pairs = jnp.array([[0, 1], [1, 2], [2, 3]])
     system = jp.System([jp.Gravity(jnp.array([0.0, -9.81])), jp.Springs(pairs, 1e5, 1.0, jnp.array([0.5, 0.0, 0.5]))])
     p = jp.Particles(x, m=0.1, pinned=jnp.array([0, 3]))
-    loss = lambda k: jnp.sum(jp.simulate(system if k is None else eqx.tree_at(lambda s: s.forces[1].stiffness, system, k),
-                                         p, t1=0.5, dt=1 / 30, solver=jp.ImplicitEuler()).x[-1] ** 2)
-    traj = jp.simulate(system, p, t1=0.5, dt=1 / 30, solver=jp.ImplicitEuler(), saveat=jnp.linspace(0, 0.5, 6))
+
+    def loss(k):  # (the trajectory as auxiliary output: one program for the motion and the gradient)
+        traj = jp.simulate(eqx.tree_at(lambda s: s.forces[1].stiffness, system, k), p, t1=0.5, dt=1 / 30,
+                           solver=jp.ImplicitEuler(), saveat=jnp.linspace(0, 0.5, 6))
+        return jnp.sum(traj.x[-1] ** 2), traj
+
+    grad, traj = jax.jit(jax.grad(loss, has_aux=True))(jnp.array(1e5))
     assert np.all(np.isfinite(traj.x))
     np.testing.assert_array_equal(traj.x[:, 0], np.broadcast_to(x[0], (6, 2)))
     np.testing.assert_array_equal(traj.x[:, 3], np.broadcast_to(x[3], (6, 2)))
-    assert np.isfinite(jax.grad(loss)(jnp.array(1e5)))
+    assert np.isfinite(grad)
 
 
 def test_an_unconverged_solve_is_a_failure_raised_or_returned():
