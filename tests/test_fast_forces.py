@@ -27,6 +27,11 @@ def _jit(transform):
     return lambda *args, **kwargs: jax.jit(transform(*args, **kwargs))
 
 
+def _in_x_and_v(transform, force, q):
+    """The Jacobians of `force(x, v)` in x and in v at the state `q`, one compiled program."""
+    return _jit(transform)(force, argnums=(0, 1))(q.x, q.v)
+
+
 class _ReverseMode:
     """A system's forces as `simulate` prepares them for a reverse-only adjoint and an explicit
     solver: pair and grid forces with their hand-organised reverse rules."""
@@ -36,12 +41,20 @@ class _ReverseMode:
         assert self.field.reverse_mode
 
     def force(self, p):
-        return self.field.force(p.x, p.v, p.m, jnp.zeros((), p.x.dtype))
+        return _field_force(self.field, p.x, p.v, p.m, jnp.zeros((), p.x.dtype))
+
+
+@eqx.filter_jit
+def _field_force(field, x, v, m, t):
+    # Compiled as one program (called eagerly, every operation of every kernel would compile
+    # on its own); inlined under a test's jit.
+    return field.force(x, v, m, t)
 
 
 _reverse_mode = _ReverseMode
 
 
+@eqx.filter_jit
 @eqx.filter_jit
 def _energy_forces(system, p):
     """-dU/dx - dD/dv from the totals the forces declare, with one global jax.grad each
@@ -87,9 +100,10 @@ def test_pair_path_gradients_match_the_global_gradient_path(x64):
     # force depends on x through the spring direction)
     state_force = lambda x, v: system.force(jp.Particles(x, v, q.m, q.pinned))
     state_reference = lambda x, v: _energy_forces(system, jp.Particles(x, v, q.m, q.pinned))
-    for argnum in (0, 1):
-        np.testing.assert_allclose(_jit(jax.jacfwd)(state_force, argnum)(q.x, q.v), _jit(jax.jacfwd)(state_reference, argnum)(q.x, q.v), rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(_jit(jax.jacrev)(state_force, argnum)(q.x, q.v), _jit(jax.jacfwd)(state_reference, argnum)(q.x, q.v), rtol=1e-10, atol=1e-9)
+    expected = _in_x_and_v(jax.jacfwd, state_reference, q)
+    for got in (_in_x_and_v(jax.jacfwd, state_force, q), _in_x_and_v(jax.jacrev, state_force, q)):
+        for a, b in zip(got, expected):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
 
 
 def test_pair_path_is_finite_for_coincident_particles_and_zero_length_springs():
@@ -126,11 +140,11 @@ def test_reverse_mode_pair_rule_equals_jax_derivatives_of_the_pair_path(x64):
     # In x and v, with the springs' incidence tables (one pass adds both cotangents back) and
     # without them (segment sums).
     no_tables = eqx.tree_at(lambda s: s.forces[1], system, _without_tables(system.forces[1]))
-    for argnum in (0, 1):
-        state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
-        expected = _jit(jax.jacfwd)(state(system), argnum)(q.x, q.v)
-        for s in (system, no_tables):
-            np.testing.assert_allclose(_jit(jax.jacrev)(state(reverse(s)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+    state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
+    expected = _in_x_and_v(jax.jacfwd, state(system), q)
+    for s in (system, no_tables):
+        for a, b in zip(_in_x_and_v(jax.jacrev, state(reverse(s)), q), expected):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
 
 
 def test_per_spring_parameters_are_taken_per_pair_on_every_path(x64):
@@ -262,10 +276,10 @@ def test_grid_path_gradients_match_the_global_gradient_path(x64):
     np.testing.assert_allclose(jit(jax.jacfwd, fast)(theta), jit(jax.jacfwd, reference)(theta), rtol=1e-11)
     state_force = lambda x, v: system.force(jp.Particles(x, v, q.m, q.pinned))
     state_reference = lambda x, v: _energy_forces(system, jp.Particles(x, v, q.m, q.pinned))
-    for argnum in (0, 1):
-        expected = jit(jax.jacfwd, state_reference, argnum)(q.x, q.v)
-        np.testing.assert_allclose(jit(jax.jacfwd, state_force, argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
-        np.testing.assert_allclose(jit(jax.jacrev, state_force, argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+    expected = _in_x_and_v(jax.jacfwd, state_reference, q)
+    for got in (_in_x_and_v(jax.jacfwd, state_force, q), _in_x_and_v(jax.jacrev, state_force, q)):
+        for a, b in zip(got, expected):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
 
 
 def test_reverse_mode_grid_rule_equals_jax_derivatives_of_the_grid_path(x64):
@@ -282,10 +296,9 @@ def test_reverse_mode_grid_rule_equals_jax_derivatives_of_the_grid_path(x64):
     np.testing.assert_allclose(_jit(jax.jacrev)(fast)(theta), _jit(jax.jacfwd)(plain)(theta), rtol=1e-11, atol=1e-12)
     loss = lambda f: lambda theta: jnp.sum(jnp.sin(f(theta)))
     np.testing.assert_allclose(jax.jit(_jit(jax.jacrev)(jax.grad(loss(fast))))(theta), jax.jit(_jit(jax.jacfwd)(_jit(jax.jacfwd)(loss(plain))))(theta), rtol=1e-10)
-    for argnum in (0, 1):
-        state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
-        expected = _jit(jax.jacfwd)(state(system), argnum)(q.x, q.v)
-        np.testing.assert_allclose(_jit(jax.jacrev)(state(_reverse_mode(system)), argnum)(q.x, q.v), expected, rtol=1e-10, atol=1e-9)
+    state = lambda s: lambda x, v: s.force(jp.Particles(x, v, q.m, q.pinned))
+    for a, b in zip(_in_x_and_v(jax.jacrev, state(_reverse_mode(system)), q), _in_x_and_v(jax.jacfwd, state(system), q)):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9)
 
 
 def test_grid_path_is_finite_for_coincident_nodes():

@@ -67,11 +67,11 @@ def test_batched_loss_and_its_gradient_are_the_means_over_trajectories(x64):
     batch = jp.trajectory_loss(jp.Observations(TS, xs), starts, dt=1e-3)
     singles = [jp.trajectory_loss(jp.Observations(TS, xs[k]), q, dt=1e-3) for k, q in enumerate(starts)]
     start = _start(true)
-    np.testing.assert_allclose(batch(start), np.mean([f(start) for f in singles]), rtol=1e-12)
+    (value, g_batch), each = eqx.filter_value_and_grad(batch)(start), [eqx.filter_value_and_grad(f)(start) for f in singles]
+    np.testing.assert_allclose(value, np.mean([v for v, _ in each]), rtol=1e-12)
     # and its gradient is the mean gradient
-    g_batch = eqx.filter_grad(batch)(start).forces[1].stiffness
-    g_mean = np.mean([eqx.filter_grad(f)(start).forces[1].stiffness for f in singles])
-    np.testing.assert_allclose(g_batch, g_mean, rtol=1e-10)
+    g_mean = np.mean([g.forces[1].stiffness for _, g in each])
+    np.testing.assert_allclose(g_batch.forces[1].stiffness, g_mean, rtol=1e-10)
 
 
 def test_model_with_particles_trains_the_masses(x64):
