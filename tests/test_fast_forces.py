@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
-from helpers import lecture_spring_forces
+from helpers import lecture_spring_forces, value_and_derivative
 
 
 def _state(p, key, scale=0.05):
@@ -187,14 +187,15 @@ def test_reverse_mode_pair_rule_through_simulate_matches_forward_mode_and_differ
         return jnp.sum(jp.simulate(s, p, t1=0.2, dt=1e-3, adjoint=adjoint).x[-1] ** 2)
 
     theta = jnp.array([50.0, 0.5])
-    reverse = jax.grad(loss)(theta)
+    both = value_and_derivative(loss)
+    reverse = both(theta)[1]
     forward = _jit(jax.jacfwd)(lambda th: loss(th, diffrax.ForwardMode()))(theta)
     np.testing.assert_allclose(reverse, forward, rtol=1e-10)
     # a checkpoint at each of the 200 steps (simulate raises it to the step budget: the fast path)
-    every_step = jax.grad(lambda th: loss(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=200)))(theta)
+    every_step = jax.jit(jax.grad(lambda th: loss(th, diffrax.RecursiveCheckpointAdjoint(checkpoints=200))))(theta)
     np.testing.assert_allclose(every_step, forward, rtol=1e-10)
     h = jnp.array([1e-4, 1e-6])
-    fd = [(loss(theta.at[k].add(h[k])) - loss(theta.at[k].add(-h[k]))) / (2 * h[k]) for k in range(2)]
+    fd = [(both(theta.at[k].add(h[k]))[0] - both(theta.at[k].add(-h[k]))[0]) / (2 * h[k]) for k in range(2)]
     np.testing.assert_allclose(reverse, fd, rtol=1e-6)
 
 

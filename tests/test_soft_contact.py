@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
-from helpers import central_difference
+from helpers import central_difference, value_and_derivative
 
 G = 9.81
 
@@ -145,10 +145,10 @@ def _bounce_loss(theta, x0y):
 @pytest.mark.parametrize("x0y", [0.05, 0.0, -0.02], ids=["falling", "exactly_touching", "deeply_penetrating"])
 def test_soft_contact_gradients_match_finite_differences(x64, x0y):
     theta = jnp.array([3e3, 20.0, 0.3, 0.2, 0.8])   # stiffness, damping, mu, k_f, initial horizontal speed
-    f = jax.jit(lambda t: _bounce_loss(t, x0y))
-    grad = jax.grad(f)(theta)
+    both = value_and_derivative(lambda t: _bounce_loss(t, x0y))
+    grad = both(theta)[1]
     assert np.all(np.isfinite(grad))
-    fd = central_difference(f, theta, eps=1e-6 * np.maximum(np.abs(np.asarray(theta)), 1.0))
+    fd = central_difference(lambda t: both(t)[0], theta, eps=1e-6 * np.maximum(np.abs(np.asarray(theta)), 1.0))
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-9)
 
 
@@ -228,9 +228,9 @@ def test_zero_contact_coefficients_left_out_keep_values_and_gradients(x64):
 
     zeros = jnp.array([3e3, 0.0, 0.0, 0.0, 0.8])
     concrete = _bounce_loss(zeros, 0.0)                  # closed over: the terms are left out
-    traced = jax.jit(loss)(zeros)                        # traced: every term is evaluated
+    both = value_and_derivative(loss)
+    traced, grad = both(zeros)                           # traced: every term is evaluated
     np.testing.assert_allclose(concrete, traced, rtol=1e-13)
-    grad = jax.grad(loss)(zeros)
     assert np.all(grad[1:4] != 0)                        # each coefficient moves the bounce
-    fd = central_difference(jax.jit(loss), zeros, eps=1e-6 * np.maximum(np.abs(np.asarray(zeros)), 1.0))
+    fd = central_difference(lambda t: both(t)[0], zeros, eps=1e-6 * np.maximum(np.abs(np.asarray(zeros)), 1.0))
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-9)

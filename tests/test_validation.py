@@ -153,10 +153,10 @@ def test_coincident_particles_give_finite_forces_and_gradients():
                        jp.Constraint(jp.Distance(0.3), jnp.array([0, 1]), 5.0, 0.5)])
         return jnp.sum(jp.simulate(s, jp.Particles(x, v), t1=0.2, dt=1e-3).x[-1] ** 2) + jnp.sum(s.force(jp.Particles(x, v)))
 
-    gx, gk = jax.grad(loss, argnums=(0, 1))(x, 10.0)
+    gx, gk = jax.jit(jax.grad(loss, argnums=(0, 1)))(x, 10.0)
     assert np.all(np.isfinite(gx)) and np.isfinite(gk)
     # the force's own Jacobian at the coincident point
-    jac = jax.jacfwd(lambda x: system.force(jp.Particles(x, v)))(x)
+    jac = jax.jit(jax.jacfwd(lambda x: system.force(jp.Particles(x, v))))(x)
     assert np.all(np.isfinite(jac))
     # and a zero-length spring is the linear spring f = -k l away from coincidence
     q = jp.Particles(jnp.array([[0.0, 0.0], [0.3, -0.4]]))
