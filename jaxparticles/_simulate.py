@@ -157,8 +157,9 @@ class _Setup(NamedTuple):
     max_steps: int
     saveat: diffrax.SaveAt
     ts: jax.Array | None  # the save times, for the segmented solves (None: t1 only)
-    n: float | None  # (t1 - t0)/dt for chunks between rebuilds (None otherwise: kept out of the
-    # compiled program's static part, so that a new traced dt or t1 with the same max_steps reuses it)
+    # (t1 - t0)/dt for chunks between rebuilds, else None: it is part of the compiled program's
+    # static key, so a new traced dt or t1 with the same max_steps reuses the program.
+    n: float | None
     contact: AbstractContactModel
     rebuild_every: int | None
     neighbors: bool  # whether the system holds neighbour lists

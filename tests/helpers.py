@@ -1,5 +1,7 @@
-"""Independent references for the tests: Witkin's explicit force laws, written out in numpy."""
+"""Independent references for the tests (Witkin's explicit force laws, written out in numpy),
+central finite differences, and one compiled program for a value and its derivative."""
 
+import jax
 import numpy as np
 
 
@@ -39,9 +41,8 @@ def value_and_derivative(loss, argnums=0, forward=False):
     `jax.value_and_grad`, or with `forward` `jax.jacfwd` carrying the value as its auxiliary
     output. A test's finite differences evaluate this same compiled program's values, so the
     derivative and the differences it is checked against cost one compilation, not two."""
-    import jax
-
     if forward:
-        with_value = jax.jacfwd(lambda *a: (loss(*a), loss(*a)), argnums=argnums, has_aux=True)
+        twice = lambda value: (value, value)
+        with_value = jax.jacfwd(lambda *a: twice(loss(*a)), argnums=argnums, has_aux=True)
         return jax.jit(lambda *a: tuple(reversed(with_value(*a))))
     return jax.jit(jax.value_and_grad(loss, argnums=argnums))
