@@ -80,8 +80,8 @@ def test_missing_samples_leave_the_loss_and_its_gradient(tmp_path, x64):
     other = eqx.tree_at(WHERE, true, (jnp.asarray(150.0), jnp.asarray(0.6)))
     y = np.asarray(jp.simulate(other, p, t1=1.0, dt=1e-3, saveat=jnp.asarray(TS)).x)
     err = np.sum((y - x) ** 2, axis=-1)[np.asarray(obs.mask)]
-    np.testing.assert_allclose(loss(other), err.mean(), rtol=1e-12)
-    g = eqx.filter_grad(loss)(other)
+    value, g = eqx.filter_jit(eqx.filter_value_and_grad(loss))(other)
+    np.testing.assert_allclose(value, err.mean(), rtol=1e-12)
     assert np.all(np.isfinite(WHERE(g)))
     # Whatever a missing sample holds (NaN included), it enters neither value nor gradient.
     mask = np.asarray(obs.mask)
