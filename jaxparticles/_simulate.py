@@ -84,7 +84,9 @@ def simulate(
     - `max_steps`: the step budget of each diffrax solve (the whole interval, one segment
         between impacts, or one chunk between rebuilds). Default: enough for `(t1 - t0)/dt`
         fixed steps (when those are concrete), otherwise 65536 (4096 per segment between
-        exact impacts).
+        exact impacts). Called eagerly, `simulate` compiles one program per step budget (and
+        per Python-number `t0`, `t1`, `dt`): to sweep step sizes or horizons without
+        recompiling, pass the times as arrays and one `max_steps` that covers the longest run.
     - `throw`: if `True` (default) a failure raises an error saying what happened and what to
         change — also under `jax.jit`, `jax.vmap`, `jax.grad` and `jax.jacfwd`; if `False` it is
         returned as `Trajectory.result` and `Trajectory.lost_pairs` (errors as values).
