@@ -55,7 +55,6 @@ _reverse_mode = _ReverseMode
 
 
 @eqx.filter_jit
-@eqx.filter_jit
 def _energy_forces(system, p):
     """-dU/dx - dD/dv from the totals the forces declare, with one global jax.grad each
     (compiled as one program)."""
