@@ -139,10 +139,6 @@ def _stacked(constraints, x, shapes=None):
     return jnp.concatenate([jnp.ravel(c) for c in values])
 
 
-def _shapes(constraints, x) -> list[tuple]:
-    return [jax.eval_shape(h.values, x).shape for h in constraints]
-
-
 def solver_for(solver, n: int, dtype) -> lx.AbstractLinearSolver:
     """`solver`, or by default: a dense SVD (a least-squares, minimum-norm λ for redundant
     constraints) up to `DENSE_LIMIT` scalar constraints `n`, beyond them matrix-free conjugate
@@ -219,11 +215,18 @@ def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
     return _solve(lin, x, w, b), lin
 
 
-def multipliers(constraints, solver, x, v, f, w) -> Float[Array, " n_c"]:
-    r"""The Lagrange multipliers $\lambda$ `(n_c,)` for positions `x`, velocities `v`, applied
-    forces `f` `(N, d)` (N) and inverse masses `w` `(N,)` (1/kg, zero on pinned particles); see
-    the module docstring. `solver`: a lineax solver, or `None` for `solver_for`'s default."""
-    return _multipliers(constraints, solver, x, v, f, w)[0]
+def multipliers(constraints, solver, x, v, f, w) -> tuple[Array, ...]:
+    r"""The Lagrange multipliers $\lambda$ for positions `x`, velocities `v`, applied forces `f`
+    `(N, d)` (N) and inverse masses `w` `(N,)` (1/kg, zero on pinned particles), one array per
+    constraint object shaped like its `values`; see the module docstring. `solver`: a lineax
+    solver, or `None` for `solver_for`'s default."""
+    lam, lin = _multipliers(constraints, solver, x, v, f, w)
+    out, start = [], 0
+    for shape in lin.shapes:
+        size = int(np.prod(shape))
+        out.append(lam[start:start + size].reshape(shape))
+        start += size
+    return tuple(out)
 
 
 def constraint_force(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
@@ -243,13 +246,3 @@ def project(constraints, solver, x, v, w, iterations: int):
         x = x - w[:, None] * lin.JT(_solve(lin, x, w, lin.c))
     lin = _linearise(constraints, solver, x)
     return x, v - w[:, None] * lin.JT(_solve(lin, x, w, lin.J(v)))
-
-
-def split(constraints, x, lam) -> tuple:
-    """`λ` `(n_c,)` split per constraint object, each shaped like its `values(x)`."""
-    out, start = [], 0
-    for shape in _shapes(constraints, x):
-        size = int(np.prod(shape))
-        out.append(lam[start:start + size].reshape(shape))
-        start += size
-    return tuple(out)

@@ -87,8 +87,7 @@ def _multipliers(field, x, v, m, free, t):
     if not field.constraints:
         return ()
     w = jnp.asarray(free, x.dtype) / m
-    lam = _constraints.multipliers(field.constraints, field.constraint_solver, x, v, field.force(x, v, m, t), w)
-    return _constraints.split(field.constraints, x, lam)
+    return _constraints.multipliers(field.constraints, field.constraint_solver, x, v, field.force(x, v, m, t), w)
 
 
 @eqx.filter_jit
