@@ -20,22 +20,45 @@ def is_explicit(solver) -> bool:
     return isinstance(solver, _EXPLICIT_SOLVERS)
 
 
+def _innermost_vector_field(terms):
+    """The vector field of the term inside diffrax's wrappers (`WrapTerm`, ...), or None."""
+    term = terms
+    while hasattr(term, "term"):  # diffrax's wrappers hold the user's term
+        term = term.term
+    return getattr(term, "vector_field", None)
+
+
+def _is_jaxparticles_field(vf) -> bool:
+    from .._system import System, VectorField
+
+    return isinstance(vf, VectorField) or isinstance(getattr(vf, "__self__", None), System)
+
+
 def vector_field_of(terms, solver):
     """The jaxparticles `VectorField` inside diffrax `terms`, for a solver that needs more than
     its values (a linearisation, the hard constraints); `solver` names itself in the error."""
-    from .._system import System, VectorField
+    from .._system import VectorField
 
-    term = terms
-    while hasattr(term, "term"):  # diffrax's wrappers (WrapTerm, ...) hold the user's term
-        term = term.term
-    vf = getattr(term, "vector_field", None)
+    vf = _innermost_vector_field(terms)
     if isinstance(vf, VectorField):
         return vf
-    if isinstance(getattr(vf, "__self__", None), System):  # diffrax.ODETerm(system.vector_field)
+    if _is_jaxparticles_field(vf):  # diffrax.ODETerm(system.vector_field)
         return vf.__self__.prepare(solver)
     raise ValueError(
         f"{type(solver).__name__}: needs a jaxparticles vector field, got a term whose vector field is "
         f"{type(vf).__name__}; use jaxparticles.simulate, or diffrax.ODETerm(system.prepare(solver))")
+
+
+def position_rate(terms, t, y, args):
+    r"""$\dot x$ at `(t, y)`: the first part of the vector field of `terms` at `y = (x, v)`.
+
+    A jaxparticles vector field's is the velocity, $\dot x = v$: it is read from `y` without
+    evaluating the forces, which would otherwise be traced and differentiated with the step and
+    only then removed by XLA as unused. Any other vector field is evaluated whole.
+    """
+    if _is_jaxparticles_field(_innermost_vector_field(terms)):
+        return y[1]
+    return terms.vf(t, y, args)[0]
 
 
 class AbstractPartitionedSolver(diffrax.AbstractSolver):

@@ -1,4 +1,4 @@
-from .base import AbstractPartitionedSolver, axpy
+from .base import AbstractPartitionedSolver, axpy, position_rate
 import diffrax
 
 
@@ -29,7 +29,7 @@ class SymplecticEuler(AbstractPartitionedSolver):
         x0, v0 = y0
         _, a0 = terms.vf(t0, y0, args)
         v1 = axpy(h, a0, v0)
-        dx, _ = terms.vf(t1, (x0, v1), args)  # = v1 for particles; the unused f/m is removed by XLA
+        dx = position_rate(terms, t1, (x0, v1), args)  # = v1 for particles
         x1 = axpy(h, dx, x0)
         y1 = (x1, v1)
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful

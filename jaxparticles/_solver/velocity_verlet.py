@@ -2,7 +2,7 @@ import diffrax
 import equinox.internal as eqxi
 import jax
 
-from .base import AbstractPartitionedSolver, axpy
+from .base import AbstractPartitionedSolver, axpy, position_rate
 
 
 class VelocityVerlet(AbstractPartitionedSolver):
@@ -40,7 +40,7 @@ class VelocityVerlet(AbstractPartitionedSolver):
                 eqxi.unvmap_any(made_jump), lambda: terms.vf(t0, y0, args)[1], lambda: solver_state
             )
         v_half = axpy(0.5 * h, a0, v0)
-        dx, _ = terms.vf(t0 + 0.5 * h, (x0, v_half), args)  # = v_half for particles
+        dx = position_rate(terms, t0 + 0.5 * h, (x0, v_half), args)  # = v_half for particles
         x1 = axpy(h, dx, x0)
         _, a1 = terms.vf(t1, (x1, axpy(h, a0, v0)), args)
         v1 = axpy(0.5 * h, a1, v_half)
