@@ -131,11 +131,7 @@ class VectorField(eqx.Module):
         r"""The applied forces plus the hard constraints' force $J^\top \lambda$ (N) `(N, d)`;
         `free` `(N,)` (1 free, 0 pinned: a pinned particle has infinite mass for the
         multipliers)."""
-        f = self.force(x, v, m, t)
-        if not self.constraints:
-            return f
-        w = jnp.asarray(free, x.dtype) / m
-        return f + _constraints.constraint_force(self.constraints, self.constraint_solver, x, v, f, w)
+        return _total_force(self, x, v, m, free, t)
 
     def acceleration(self, t, x, v, m, free) -> Float[Array, "N d"]:
         """`f/m` (m/s²) `(N, d)` of the applied and constraint forces, zero where `free` `(N,)`
@@ -146,6 +142,18 @@ class VectorField(eqx.Module):
         x, v = y
         m, free = args
         return v, self.acceleration(t, x, v, m, free)
+
+
+# A compiled-program boundary: diffrax and optimistix trace a step, and so the forces, several
+# times (to find which parts of their state are traced, then in their loops), and `grad` again;
+# a jitted force is traced once for all of them. XLA inlines it: the program it runs is the same.
+@eqx.filter_jit
+def _total_force(field, x, v, m, free, t):
+    f = field.force(x, v, m, t)
+    if not field.constraints:
+        return f
+    w = jnp.asarray(free, x.dtype) / m
+    return f + _constraints.constraint_force(field.constraints, field.constraint_solver, x, v, f, w)
 
 
 class System(eqx.Module):

@@ -90,21 +90,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
-        field = vector_field_of(terms, self)
-        x0, v0 = y0
-        m, free = args
-        h = t1 - t0
-        theta = self.theta
-        t = t0 + theta * h
-        mask = jnp.asarray(free, x0.dtype)[:, None]
-        mass = m[:, None]
-        dv, result = self._linearised(field, x0, v0, m, mask, mass, h, t)
-        if self.newton:
-            dv, newton_result = self._newton(field, x0, v0, m, mask, h, t, dv)
-            result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
-        v1 = v0 + dv
-        x1 = x0 + h * (v0 + theta * dv)
-        y1 = (x1, v1)
+        y1, result = _step(self, vector_field_of(terms, self), t0, t1, y0, args)
         return y1, None, dict(y0=y0, y1=y1), None, result
 
     def _linearised(self, field, x0, v0, m, mask, mass, h, t):
@@ -168,6 +154,27 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
                              max_steps=self.max_newton_steps, throw=False,
                              adjoint=optx.ImplicitAdjoint(linear_solver=gmres))
         return sol.value * mask, _failed_if(sol.result != optx.RESULTS.successful)
+
+
+# One compiled-program boundary per step: diffrax traces a step several times (to find which
+# parts of its state are traced, then in its loop), and under `grad` again; a jitted step is
+# traced once for all of them. XLA inlines it, so the program it runs is the same.
+@eqx.filter_jit
+def _step(solver, field, t0, t1, y0, args):
+    x0, v0 = y0
+    m, free = args
+    h = t1 - t0
+    theta = solver.theta
+    t = t0 + theta * h
+    mask = jnp.asarray(free, x0.dtype)[:, None]
+    mass = m[:, None]
+    dv, result = solver._linearised(field, x0, v0, m, mask, mass, h, t)
+    if solver.newton:
+        dv, newton_result = solver._newton(field, x0, v0, m, mask, h, t, dv)
+        result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
+    v1 = v0 + dv
+    x1 = x0 + h * (v0 + theta * dv)
+    return (x1, v1), result
 
 
 def _failed_if(failed) -> diffrax.RESULTS:
