@@ -26,13 +26,15 @@ def test_free_fall_is_exact_for_second_order_solvers(x64, d, solver):
 
 @pytest.mark.parametrize("solver", [jp.SymplecticEuler(), jp.VelocityVerlet()], ids=["symplectic_euler", "verlet"])
 def test_solvers_work_in_plain_diffeqsolve(x64, solver):
-    # The solvers are diffrax solvers: here on a user's own (q, p) harmonic oscillator.
-    w = 3.0
-    term = diffrax.ODETerm(lambda t, y, args: (y[1], -(w**2) * y[0]))
+    # The solvers are diffrax solvers: here on a user's own (q, p) harmonic oscillator of mass
+    # mu, whose rate dq/dt = p/mu is not p (the solvers take it from the vector field, which
+    # only a jaxparticles field may skip): q = cos(w t), p = -mu w sin(w t).
+    w, mu = 3.0, 2.0
+    term = diffrax.ODETerm(lambda t, y, args: (y[1] / mu, -mu * w**2 * y[0]))
     sol = diffrax.diffeqsolve(term, solver, 0.0, 2.0, 1e-4, (jnp.array(1.0), jnp.array(0.0)), max_steps=30_000)
     tol = 1e-3 if isinstance(solver, jp.SymplecticEuler) else 1e-7
     np.testing.assert_allclose(sol.ys[0][-1], np.cos(w * 2.0), atol=tol)
-    np.testing.assert_allclose(sol.ys[1][-1], -w * np.sin(w * 2.0), atol=3 * tol)
+    np.testing.assert_allclose(sol.ys[1][-1], -mu * w * np.sin(w * 2.0), atol=3 * mu * tol)
 
 
 def test_pinned_corners_of_hanging_cloth_stay_put():
