@@ -268,6 +268,27 @@ def test_an_unconverged_solve_is_a_failure_raised_or_returned():
     assert jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=newton, throw=False).result != diffrax.RESULTS.successful
 
 
+def test_newton_finishes_in_float32_as_accurate_as_float32_allows():
+    # Float32 positions of a cloth near 1 m carry rounding of 6e-8 m, which springs of 1e4 N/m
+    # turn into force errors far above Newton's default 1e-3 sqrt(eps) m/s: its default tolerance
+    # is raised to that floor, and the float32 Newton trajectory matches float64's to 1e-3 of the
+    # distance moved (the linearised float32 step's own accuracy here). The cloth, hung from
+    # two corners, is pushed out of its plane at 1 m/s.
+    solver = jp.ImplicitMidpoint(newton=True)
+
+    def final_positions():
+        p, system = jp.scenes.cloth(8, 8, stiffness=1e4)
+        p = jp.Particles(p.x, p.v.at[:, 1].set(p.free), p.m, p.pinned)
+        return p.x, jp.simulate(system, p, t1=1 / 6, dt=1 / 60, solver=solver).x[-1]  # raises if a step failed
+
+    _, x32 = final_positions()
+    with jax.enable_x64(True):
+        start, x64 = final_positions()
+        moved = np.max(np.abs(np.asarray(x64) - np.asarray(start)))
+    assert x32.dtype == jnp.float32 and moved > 0.1
+    np.testing.assert_allclose(np.asarray(x32, np.float64), x64, atol=1e-3 * moved)
+
+
 def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_settings_are_refused(x64):
     # The same steps: equal to rounding (float64, where the CG solves' stopping points cannot
     # differ by a float32-sized amount between the two compiled programs).

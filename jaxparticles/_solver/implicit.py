@@ -93,11 +93,9 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         y1, result = _step(self, vector_field_of(terms, self), t0, t1, y0, args)
         return y1, None, dict(y0=y0, y1=y1), None, result
 
-    def _linearised(self, field, x0, v0, m, mask, mass, h, t):
+    def _linearised(self, field, lin, f0, x0, v0, m, mask, mass, h, t):
         theta = self.theta
         alpha, beta = theta * h, (theta * h) ** 2
-        f0 = field.total_force(x0, v0, m, mask[:, 0], t)
-        lin = field.linearise(x0, v0, m, t)
 
         def matrix(z):  # on the free particles; the identity on the pinned ones
             zf = z * mask
@@ -138,16 +136,32 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             dv, failed = dv + delta, failed | failed_now
         return dv, _failed_if(failed)
 
-    def _newton(self, field, x0, v0, m, mask, h, t, guess):
+    def _newton(self, field, lin, f0, x0, v0, m, mask, h, t, guess):
         theta = self.theta
+        mass = m[:, None]
+        # The residual Δv - h f/m, scaled per component by the Jacobi diagonal m/(m + θh D_ii +
+        # θ²h² K_ii) of its Jacobian: the same root and Newton steps, and a residual in units of
+        # the Δv error it implies, so that one tolerance serves both of Newton's tests.
+        stiff, damp = lin.diagonal(0.0, 1.0, x0), lin.diagonal(1.0, 0.0, x0)
+        jacobi = jax.lax.stop_gradient(mask * mass / (mass + theta * h * damp + (theta * h) ** 2 * stiff) + (1 - mask))
 
-        def residual(dv, args):  # (m/s): Δv - h f/m on the free particles, Δv on the pinned
+        def residual(dv, args):  # (m/s) on the free particles, Δv on the pinned
             field, x0, v0, m, mask, h, t = args
             vt = v0 + theta * dv
             f = field.total_force(x0 + theta * h * vt, vt, m, mask[:, 0], t)
-            return mask * (dv - h * f / m[:, None]) + (1 - mask) * dv
+            return jacobi * mask * (dv - h * f / m[:, None]) + (1 - mask) * dv
 
         _, _, rtol, atol = self._tolerances(x0.dtype)
+        # No Δv is resolved below the rounding of the forces it balances: they are evaluated at
+        # positions and velocities known to a relative eps, an error of about
+        # eps (|x| K_ii + |v| D_ii + |f_i|) per component (N), h/m_i of it in the residual.
+        # The default tolerance is at least 10x that (as Δv): in float32 it binds on stiff
+        # systems, in float64 not. A tolerance the caller chose is kept as it is.
+        if self.newton_atol is None:
+            eps = jnp.finfo(x0.dtype).eps
+            force_error = eps * (jnp.max(jnp.abs(x0)) * stiff + jnp.max(jnp.abs(v0)) * damp + jnp.abs(f0))
+            floor = 10 * optx.rms_norm(mask * jacobi * h * force_error / mass)
+            atol = jax.lax.stop_gradient(jnp.maximum(atol, floor))
         gmres = lx.GMRES(rtol=rtol, atol=atol, norm=optx.rms_norm)
         newton = optx.Newton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=gmres)
         sol = optx.root_find(residual, newton, jax.lax.stop_gradient(guess), args=(field, x0, v0, m, mask, h, t),
@@ -168,9 +182,11 @@ def _step(solver, field, t0, t1, y0, args):
     t = t0 + theta * h
     mask = jnp.asarray(free, x0.dtype)[:, None]
     mass = m[:, None]
-    dv, result = solver._linearised(field, x0, v0, m, mask, mass, h, t)
+    f0 = field.total_force(x0, v0, m, mask[:, 0], t)
+    lin = field.linearise(x0, v0, m, t)
+    dv, result = solver._linearised(field, lin, f0, x0, v0, m, mask, mass, h, t)
     if solver.newton:
-        dv, newton_result = solver._newton(field, x0, v0, m, mask, h, t, dv)
+        dv, newton_result = solver._newton(field, lin, f0, x0, v0, m, mask, h, t, dv)
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
     v1 = v0 + dv
     x1 = x0 + h * (v0 + theta * dv)
@@ -201,8 +217,10 @@ class ImplicitEuler(AbstractImplicitSolver):
         float64.
     - `max_cg_steps`: conjugate-gradient iterations a step before the step fails. Default 1000.
     - `newton`: iterate to the exact implicit step. Default `False`.
-    - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$.
-        Defaults `sqrt(eps)` and `1e-3 sqrt(eps)` m/s.
+    - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$
+        and on the Jacobi-scaled residual. Defaults `sqrt(eps)`, and `1e-3 sqrt(eps)` m/s or 10x
+        the $\Delta v$ error that rounding of the forces implies, whichever is larger (the
+        latter binds in float32 on stiff systems, where Newton could not finish otherwise).
     - `max_newton_steps`: Newton iterations before the step fails. Default 16.
     """
 
