@@ -74,12 +74,26 @@ def _force(field, x, v, m, t):
     return field.force(x, v, m, t)
 
 
+def _constraints_on(field, x, v, m, free, f):
+    """The hard constraints' force `(N, d)` (N) against the applied forces `f`."""
+    w = jnp.asarray(free, x.dtype) / m
+    return _constraints.constraint_force(field.constraints, field.constraint_solver, x, v, f, w)
+
+
 @eqx.filter_jit
 def _constraint_force(field, x, v, m, free, t):
     if not field.constraints:
         return jnp.zeros_like(x)
-    w = jnp.asarray(free, x.dtype) / m
-    return _constraints.constraint_force(field.constraints, field.constraint_solver, x, v, field.force(x, v, m, t), w)
+    return _constraints_on(field, x, v, m, free, field.force(x, v, m, t))
+
+
+# Also a compiled-program boundary inside a solve: diffrax and optimistix trace a step, and so
+# the forces, several times (to find which parts of their state are traced, then in their
+# loops), and `grad` again; a jitted force is traced once for all of them.
+@eqx.filter_jit
+def _total_force(field, x, v, m, free, t):
+    f = field.force(x, v, m, t)
+    return f + _constraints_on(field, x, v, m, free, f) if field.constraints else f
 
 
 @eqx.filter_jit
@@ -142,18 +156,6 @@ class VectorField(eqx.Module):
         x, v = y
         m, free = args
         return v, self.acceleration(t, x, v, m, free)
-
-
-# A compiled-program boundary: diffrax and optimistix trace a step, and so the forces, several
-# times (to find which parts of their state are traced, then in their loops), and `grad` again;
-# a jitted force is traced once for all of them. XLA inlines it: the program it runs is the same.
-@eqx.filter_jit
-def _total_force(field, x, v, m, free, t):
-    f = field.force(x, v, m, t)
-    if not field.constraints:
-        return f
-    w = jnp.asarray(free, x.dtype) / m
-    return f + _constraints.constraint_force(field.constraints, field.constraint_solver, x, v, f, w)
 
 
 class System(eqx.Module):

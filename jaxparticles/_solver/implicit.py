@@ -93,7 +93,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         y1, result = _step(self, vector_field_of(terms, self), t0, t1, y0, args)
         return y1, None, dict(y0=y0, y1=y1), None, result
 
-    def _linearised(self, field, lin, f0, x0, v0, m, mask, mass, h, t):
+    def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
         theta = self.theta
         alpha, beta = theta * h, (theta * h) ** 2
 
@@ -102,12 +102,11 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             az = mass * zf + alpha * lin.damping_mv(zf) + beta * lin.stiffness_mv(zf)
             return az * mask + z * (1 - mask)
 
-        # The Jacobi preconditioner changes the iterations, not the solution: no derivative.
-        diagonal = jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, x0)) * mask + (1 - mask))
-        # Scaled by max(diag) / (a lower bound of the matrix's eigenvalues: the smallest free mass,
-        # or 1 on pinned rows). Conjugate gradients are invariant to a constant factor of the
-        # preconditioner; lineax's breakdown test is not (it compares p·Ap with r·Pr against
-        # 100 n eps, which a well-posed but stiff system's smooth modes fall below).
+        # The Jacobi preconditioner 1/diagonal, scaled by max(diagonal) / (a lower bound of the
+        # matrix's eigenvalues: the smallest free mass, or 1 on pinned rows). Conjugate gradients
+        # are invariant to a constant factor of the preconditioner; lineax's breakdown test is
+        # not (it compares p·Ap with r·Pr against 100 n eps, which a well-posed but stiff
+        # system's smooth modes fall below).
         lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
         boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
         operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0),
@@ -136,14 +135,12 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             dv, failed = dv + delta, failed | failed_now
         return dv, _failed_if(failed)
 
-    def _newton(self, field, lin, f0, x0, v0, m, mask, h, t, guess):
+    def _newton(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, guess):
         theta = self.theta
-        mass = m[:, None]
         # The residual Δv - h f/m, scaled per component by the Jacobi diagonal m/(m + θh D_ii +
         # θ²h² K_ii) of its Jacobian: the same root and Newton steps, and a residual in units of
         # the Δv error it implies, so that one tolerance serves both of Newton's tests.
-        stiff, damp = lin.diagonal(0.0, 1.0, x0), lin.diagonal(1.0, 0.0, x0)
-        jacobi = jax.lax.stop_gradient(mask * mass / (mass + theta * h * damp + (theta * h) ** 2 * stiff) + (1 - mask))
+        jacobi = mask * mass / diagonal + (1 - mask)
 
         def residual(dv, args):  # (m/s) on the free particles, Δv on the pinned
             field, x0, v0, m, mask, h, t = args
@@ -158,6 +155,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # The default tolerance is at least 10x that (as Δv): in float32 it binds on stiff
         # systems, in float64 not. A tolerance the caller chose is kept as it is.
         if self.newton_atol is None:
+            stiff, damp = lin.diagonal(0.0, 1.0, x0), lin.diagonal(1.0, 0.0, x0)
             eps = jnp.finfo(x0.dtype).eps
             force_error = eps * (jnp.max(jnp.abs(x0)) * stiff + jnp.max(jnp.abs(v0)) * damp + jnp.abs(f0))
             floor = 10 * optx.rms_norm(mask * jacobi * h * force_error / mass)
@@ -184,9 +182,14 @@ def _step(solver, field, t0, t1, y0, args):
     mass = m[:, None]
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
-    dv, result = solver._linearised(field, lin, f0, x0, v0, m, mask, mass, h, t)
+    # The step matrix's diagonal, M + θh D_ii + θ²h² K_ii (1 on pinned rows): the Jacobi
+    # preconditioner of the linear solves and the scaling of Newton's residual. It changes
+    # iterations and tests, not solutions: no derivative.
+    alpha, beta = theta * h, (theta * h) ** 2
+    diagonal = jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, x0)) * mask + (1 - mask))
+    dv, result = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
     if solver.newton:
-        dv, newton_result = solver._newton(field, lin, f0, x0, v0, m, mask, h, t, dv)
+        dv, newton_result = solver._newton(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, dv)
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
     v1 = v0 + dv
     x1 = x0 + h * (v0 + theta * dv)
