@@ -32,8 +32,8 @@ from ._validation import as_float, as_index, check_index_range, check_scalar_or,
 # Feedback against drift: C̈ = -ks C - kd Ċ is critically damped at ω = 10 rad/s (a 0.1 s decay).
 DEFAULT_STIFFNESS = 100.0
 DEFAULT_DAMPING = 20.0
-# Up to this many scalar constraints the multipliers are solved densely (SVD), beyond them by
-# matrix-free conjugate gradients.
+# Up to this many scalar constraints the multipliers are solved densely (SVD), beyond them
+# matrix-free (`solver_for`).
 DENSE_LIMIT = 128
 
 
@@ -139,16 +139,30 @@ def _stacked(constraints, x, shapes=None):
     return jnp.concatenate([jnp.ravel(c) for c in values])
 
 
-def solver_for(solver, n: int, dtype) -> lx.AbstractLinearSolver:
-    """`solver`, or by default: a dense SVD (a least-squares, minimum-norm λ for redundant
-    constraints) up to `DENSE_LIMIT` scalar constraints `n`, beyond them matrix-free conjugate
-    gradients at sqrt(eps) relative tolerance, at most `10 n` iterations."""
+def solver_for(solver, n: int, coordinates: int, dtype) -> lx.AbstractLinearSolver:
+    """`solver`, or by default for `n` scalar constraints on `coordinates` = `N d` positions:
+
+    - up to `DENSE_LIMIT` constraints, a dense SVD (a least-squares, minimum-norm λ for
+      redundant constraints);
+    - beyond, in float64, with more constraints than coordinates (then they are redundant and
+      `J W Jᵀ` singular), matrix-free least squares (LSMR) at eps^(3/4) = 1.8e-12 tolerances:
+      it gives the least-squares λ where the right-hand side is not in the range of
+      `J W Jᵀ`, on which conjugate gradients cannot converge;
+    - else matrix-free conjugate gradients at sqrt(eps) relative tolerance. They converge on a
+      singular system whose right-hand side is in its range (redundant constraints that can
+      all hold). LSMR works on `J W Jᵀ`'s square, whose condition number float32 cannot
+      carry: there a wrong λ would come back as converged, where conjugate gradients report
+      the failure.
+
+    The iterative ones take at most `10 n` iterations."""
     if solver is not None:
         return solver
     if n <= DENSE_LIMIT:
         return lx.SVD()
-    tol = float(np.sqrt(np.finfo(dtype).eps))
-    return lx.CG(rtol=tol, atol=tol, max_steps=10 * n)
+    eps = float(np.finfo(dtype).eps)
+    if n > coordinates and np.dtype(dtype) == np.float64:
+        return lx.LSMR(rtol=eps**0.75, atol=eps**0.75, max_steps=10 * n)
+    return lx.CG(rtol=eps**0.5, atol=eps**0.5, max_steps=10 * n)
 
 
 _DENSE = (lx.SVD, lx.QR, lx.LU, lx.Cholesky)
@@ -174,7 +188,7 @@ def _linearise(constraints, solver, x) -> _Linearised:
     c, J = jax.linearize(lambda y: _stacked(constraints, y, shapes), x)
     transpose = jax.linear_transpose(J, x)
     JT = lambda lam: transpose(lam)[0]
-    solver = solver_for(solver, c.shape[0], x.dtype)
+    solver = solver_for(solver, c.shape[0], x.size, x.dtype)
     if isinstance(solver, _DENSE):
         Jm = jax.vmap(JT)(jnp.eye(c.shape[0], dtype=x.dtype)).reshape(c.shape[0], -1)  # row i is Jᵀ e_i
         return _Linearised(c, shapes, lambda u: Jm @ jnp.ravel(u), lambda lam: (Jm.T @ lam).reshape(x.shape),

@@ -180,9 +180,10 @@ class System(eqx.Module):
         none.
     - `constraint_solver`: the lineax solver of the multipliers' system $J W J^\top \lambda = b$.
         Default `None`: `lineax.SVD()` (dense; a least-squares, minimum-norm $\lambda$ for
-        redundant constraints) up to 128 scalar constraints, beyond them matrix-free
-        `lineax.CG` at sqrt(eps) relative tolerance. For thousands of redundant constraints,
-        `lineax.LSMR(rtol, atol)` (matrix-free least squares).
+        redundant constraints) up to 128 scalar constraints; beyond them matrix-free:
+        in float64 with more scalar constraints than coordinates `N d` (then redundant),
+        `lineax.LSMR` (least squares, eps^(3/4) tolerances); else `lineax.CG` at sqrt(eps)
+        relative tolerance.
 
     A `System` is a pytree: its float fields (stiffness, damping, g, …) are leaves that
     `jax.grad`, `jax.vmap` and optimisers see; index arrays ride along as integer leaves.

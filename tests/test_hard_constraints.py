@@ -169,6 +169,54 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     np.testing.assert_allclose(final(r)[1], (final(r + 1e-6)[0] - final(r - 1e-6)[0]) / 2e-6, rtol=1e-6)
 
 
+def test_a_braced_cloth_swings_as_a_rigid_plate_about_its_pin(x64):
+    # An 8 x 8 cloth in the plane held by rigid rods along its edges and both diagonals of every
+    # cell: 210 scalar constraints on 128 coordinates, so J W Jᵀ is singular and, beyond the
+    # 128 constraints solved densely, the default is matrix-free least squares (LSMR, float64;
+    # its tolerance 1.8e-12 gives the accelerations to about 1e-9). Pinned at one
+    # corner, it is a rigid plate: a compound pendulum of moment of inertia I = Σ m r² about the
+    # pin, whose angle ψ of the centre of mass from the downward vertical obeys
+    # ψ'' = -(M g d / I) sin ψ (solved by scipy). At rest, every particle accelerates as
+    # a_i = ψ''(0) ẑ × r_i.
+    side, a = 8, 0.05
+    ij = np.stack(np.meshgrid(np.arange(side), np.arange(side), indexing="ij"), -1).reshape(-1, 2)
+    x = ij * a
+    index = lambda i, j: i * side + j
+    rods = [(index(i, j), index(i + di, j + dj)) for i in range(side) for j in range(side)
+            for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if 0 <= i + di < side and 0 <= j + dj < side]
+    rods = np.array(rods)
+    length = np.linalg.norm(x[rods[:, 0]] - x[rods[:, 1]], axis=1)
+    edge = np.isclose(length, a)
+    build = lambda: jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[
+        jp.HardConstraint(jp.Distance(a), jnp.asarray(rods[edge])),
+        jp.HardConstraint(jp.Distance(a * np.sqrt(2)), jnp.asarray(rods[~edge]))])
+    m = 0.01
+    p = jp.Particles(jnp.asarray(x), m=m, pinned=[0])
+    system = build()
+    M, I = m * (side**2 - 1), m * np.sum(x**2)
+    com = m * x.sum(axis=0) / M
+    d, psi0 = np.linalg.norm(com), np.arctan2(com[0], -com[1])
+    accel = (system.force(p) + system.constraint_force(p)) / m
+    alpha0 = -M * G * d / I * np.sin(psi0)
+    np.testing.assert_allclose(accel[1:], alpha0 * np.stack([-x[1:, 1], x[1:, 0]], axis=1), rtol=1e-8, atol=1e-8)
+    # The same plate in motion for 0.3 s: rigid, and turned by the pendulum's angle.
+    ts = np.linspace(0.0, 0.3, 4)
+    ref = solve_ivp(lambda t, y: [y[1], -M * G * d / I * np.sin(y[0])], (0.0, 0.3), [psi0, 0.0], t_eval=ts,
+                    method="DOP853", rtol=1e-12, atol=1e-12)
+    traj = jp.simulate(system, p, t1=0.3, dt=1e-2, solver=diffrax.Tsit5(), saveat=jnp.asarray(ts))
+    turn = ref.y[0] - psi0
+    rotation = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1), np.stack([np.sin(turn), np.cos(turn)], -1)], -2)
+    np.testing.assert_allclose(traj.x, np.einsum("tij,nj->tni", rotation, x), atol=1e-8)
+    # In float32 the default stays conjugate gradients (they converge on this singular but
+    # consistent system; LSMR would square its condition number): to 2e-3 of the largest.
+    with jax.enable_x64(False):
+        p32, system32 = jp.Particles(jnp.asarray(x, jnp.float32), m=m, pinned=[0]), build()
+        accel32 = (system32.force(p32) + system32.constraint_force(p32)) / m
+        assert accel32.dtype == jnp.float32
+        expected = alpha0 * np.stack([-x[1:, 1], x[1:, 0]], axis=1)
+        assert np.max(np.abs(np.asarray(accel32[1:]) - expected)) < 2e-3 * np.max(np.abs(expected))
+
+
 def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
     # 150 rigid links (more than the 128 solved densely by default): conjugate gradients on
     # J W Jᵀ, matrix-free, against the dense SVD solve of the same system.
