@@ -151,8 +151,8 @@ def solver_for(solver, n: int, coordinates: int, dtype) -> lx.AbstractLinearSolv
     - else matrix-free conjugate gradients at sqrt(eps) relative tolerance. They converge on a
       singular system whose right-hand side is in its range (redundant constraints that can
       all hold). LSMR works on `J W Jᵀ`'s square, whose condition number float32 cannot
-      carry: there a wrong λ would come back as converged, where conjugate gradients report
-      the failure.
+      carry: in float32 it can return a wrong λ as converged, where conjugate gradients
+      report the failure.
 
     The iterative ones take at most `10 n` iterations."""
     if solver is not None:
