@@ -260,3 +260,44 @@ def project(constraints, solver, x, v, w, iterations: int):
         x = x - w[:, None] * lin.JT(_solve(lin, x, w, lin.c))
     lin = _linearise(constraints, solver, x)
     return x, v - w[:, None] * lin.JT(_solve(lin, x, w, lin.J(v)))
+
+
+def contact_impulse(constraints, solver, x, v, w, normals, active):
+    r"""Velocities `(N, d)` after the impulses of the hard constraints and of the contacts
+    together (Baraff, *Analytical methods for dynamic simulation of non-penetrating rigid
+    bodies*, 1989, for bilateral contacts): the velocity `v` that a contact model has just reset
+    is changed by $W A^\top \mu$, with $A$ the constraints' $J$ stacked over the active
+    contacts' normals, so that $J v^+ = 0$ and every active contact keeps the normal velocity
+    the reset gave it ($n_i \cdot v^+_i = n_i \cdot v_i$). Where the reset was an impact with
+    restitution $e$ on a rigid body, this is that body's impact: its contact point leaves at
+    $-e$ times its approach speed, with the body's own impulses along the constraints.
+
+    `normals` `(K, N, d)` and `active` `(K, N)` (1 in contact, 0 not) per collider; `w` `(N,)`
+    the inverse masses (zero on pinned particles). The contacts are held at their velocities,
+    not released where they would pull (no complementarity). `solver` as for `multipliers`."""
+    lin = _linearise(constraints, solver, x)
+    n_c = lin.c.shape[0]
+    active = active.astype(x.dtype)
+
+    def apply_t(mu, nu):  # Aᵀ (μ, ν): (N, d)
+        return lin.JT(mu) + jnp.sum((active * nu)[..., None] * normals, axis=0)
+
+    def apply(u):  # A u: constraint rows, then one contact row per collider and particle
+        return lin.J(u), active * jnp.sum(normals * u[None], axis=-1)
+
+    def matrix(z):  # A W Aᵀ, and the identity on the inactive contact rows
+        mu, nu = z
+        a_mu, a_nu = apply(w[:, None] * apply_t(mu, nu))
+        return a_mu, a_nu + (1 - active) * nu
+
+    shape = (jax.ShapeDtypeStruct((n_c,), x.dtype), jax.ShapeDtypeStruct(active.shape, x.dtype))
+    operator = lx.FunctionLinearOperator(matrix, shape, (lx.symmetric_tag, lx.positive_semidefinite_tag))
+    rhs = (-lin.J(v), jnp.zeros_like(active))
+    scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs[0])))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    solve_with = solver_for(solver, n_c + active.size, x.size, x.dtype)
+    sol = lx.linear_solve(operator, (rhs[0] / scale, rhs[1]), solve_with, throw=False)
+    mu, nu = (a * scale for a in sol.value)
+    out = v + w[:, None] * apply_t(mu, nu)
+    # A failed solve gives NaN: the non-finite state every driver reports.
+    return jnp.where(sol.result == lx.RESULTS.successful, out, jnp.nan)

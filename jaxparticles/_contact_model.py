@@ -28,8 +28,8 @@ class HardContact(AbstractContactModel):
     symplectic-Euler step ([`jaxparticles.HardContactEuler`][]): a colliding particle has its
     velocity reflected, $v' = v_T - k_r v_N$ ($k_r$ the collider's `restitution`), a resting one
     has the pushing force cancelled and feels linear friction $-k_f(-n\cdot f)v_T$. Fixed steps.
-    Not for systems with [`jaxparticles.HardConstraint`][]s (a `ValueError`): the reset does not
-    include the constraints' impulses.
+    With [`jaxparticles.HardConstraint`][]s, a step with a particle in contact also applies the
+    constraints' impulses, solved with the contacts' (a body of rods bounces as a rigid body).
 
     **Arguments:**
 
@@ -64,9 +64,9 @@ class ExactImpacts(AbstractContactModel):
         `optimistix.Newton` with tolerances 1e-10 (float64) or 1e-5 (float32).
 
     With this model `simulate`'s default solver is `diffrax.Tsit5()` and its default controller
-    `diffrax.PIDController(rtol=1e-8, atol=1e-8)`. Not for systems with
-    [`jaxparticles.HardConstraint`][]s (a `ValueError`): the reset does not include the
-    constraints' impulses.
+    `diffrax.PIDController(rtol=1e-8, atol=1e-8)`. With [`jaxparticles.HardConstraint`][]s an
+    impact also applies the constraints' impulses, solved with the impact's (a body of rods
+    bounces as a rigid body, by Newton's impact law at its contact point).
     """
 
     max_impacts: int = eqx.field(default=8, static=True)

@@ -17,7 +17,7 @@ import jax.tree_util as jtu
 import numpy as np
 import optimistix as optx
 
-from . import _failure
+from . import _constraints, _failure
 from ._colliders.base import AbstractCollider
 from ._contact_model import AbstractContactModel, ExactImpacts, HardContact, SoftContact, tolerance_for
 from ._neighbors import NeighborList
@@ -175,12 +175,6 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
     if solver is not None and not isinstance(solver, diffrax.AbstractSolver):
         raise ValueError(f"simulate: solver must be a diffrax.AbstractSolver, got {type(solver).__name__}")
     contact = _contact_model(contact, solver)
-    if system.constraints and not isinstance(contact, SoftContact):
-        # Their velocity resets change a constrained particle's velocity alone; a reset that
-        # respects the constraints needs the constraint impulses solved with the impact's.
-        raise ValueError(f"simulate: contact={type(contact).__name__}() resets velocities without the hard constraints' "
-                         "impulses, so it does not support a system with constraints; use contact=SoftContact() "
-                         "(the default), or jaxparticles.Constraint penalty springs instead of HardConstraint")
     exact = isinstance(contact, ExactImpacts)
     if isinstance(contact, HardContact):
         solver = SymplecticEuler()  # (the hard step replaces it; kept for the checks below)
@@ -497,12 +491,21 @@ def _solve_impacts(s, field, solver, y0, args, colliders, pairs):
         broken = ~done & ~(jnp.all(jnp.isfinite(xe)) & jnp.all(jnp.isfinite(ve)))
         impact = (sol.result == diffrax.RESULTS.event_occurred) & ~done & ~broken
         # Reset every pair whose event fired: v' = v_T - k_r v_N for the particle at its collider.
+        active = jnp.zeros((len(colliders), x0.shape[0]), bool)
         for (i, c), fired in zip(pairs, sol.event_mask):
             col = colliders[c]
             nrm = col.normal(xe[i])
             vn = jnp.dot(nrm, ve[i])
             hit = impact & fired & (vn < 0)
             ve = ve.at[i].set(jnp.where(hit, ve[i] - (1.0 + col.contact.restitution) * vn * nrm, ve[i]))
+            active = active.at[c, i].set(hit)
+        if field.constraints:
+            # The hard constraints' impulses with the impacts': a body of rods bounces as a body.
+            m, free = args
+            normals = jnp.stack([jax.vmap(col.normal)(xe) for col in colliders])
+            kicked = _constraints.contact_impulse(field.constraints, field.constraint_solver, xe, ve,
+                                                  jnp.asarray(free, dtype) / m, normals, active)
+            ve = jnp.where(jnp.any(active), kicked, ve)
         failed = ~done & ~impact & (sol.result != diffrax.RESULTS.successful)
         result = diffrax.RESULTS.where(failed, sol.result, result)
         result = diffrax.RESULTS.where(broken & ~failed, diffrax.RESULTS.nonfinite, result)

@@ -217,6 +217,82 @@ def test_a_braced_cloth_swings_as_a_rigid_plate_about_its_pin(x64):
         assert np.max(np.abs(np.asarray(accel32[1:]) - expected)) < 2e-3 * np.max(np.abs(expected))
 
 
+def _rigid_bounce(r, m, u, e):
+    """Newton's impact of a rigid body of point masses `m` at `r` (2-d), all moving at (0, -u),
+    whose point 0 hits the floor (normal (0, 1)) with restitution e: an impulse P n at the
+    contact with P = (1 + e) u / (1/M + (rho x n)^2 / I), rho the contact point from the centre
+    of mass. Returns the centre of mass, its velocity after, the angular velocity, and the
+    particles' velocities after."""
+    M = m.sum()
+    com = m @ r / M
+    rho = r - com
+    I = np.sum(m * np.sum(rho**2, axis=1))
+    arm = rho[0, 0]  # rho x n
+    P = (1 + e) * u / (1 / M + arm**2 / I)
+    v_com, omega = np.array([0.0, -u + P / M]), arm * P / I
+    return com, v_com, omega, v_com + omega * np.stack([-rho[:, 1], rho[:, 0]], axis=1)
+
+
+@pytest.mark.parametrize("e", [1.0, 0.5])
+def test_a_rigid_rod_bounces_off_the_floor_as_a_rigid_body(x64, e):
+    # A rod (two masses joined by a HardConstraint) falls tilted at 30 degrees, without rotating
+    # and without gravity, onto a floor; its low end hits it with the lecture's hard contact
+    # (restitution e). The rod and the contact's impulses are solved together, so it bounces as
+    # a rigid body (Newton's impact law): an impulse P n at the contact with
+    # P = (1 + e) u / (1/M + (rho x n)^2 / I) (rho the contact point from the centre of mass),
+    # the centre of mass leaving at -u + P/M and the rod turning at omega = (rho x n) P / I. With
+    # e = 1 its kinetic energy is kept. No external force acts afterwards: the centre of mass
+    # moves in a straight line.
+    L, u, h, theta = 0.5, 1.0, 1e-3, np.pi / 6
+    m = np.array([0.3, 0.1])
+    x = np.array([[0.0, 0.4 * u * h], [L * np.cos(theta), 0.4 * u * h + L * np.sin(theta)]])
+    p = jp.Particles(jnp.asarray(x), jnp.asarray([[0.0, -u], [0.0, -u]]), m=jnp.asarray(m))
+    floor = jp.Plane(jnp.zeros(2), jnp.array([0.0, 1.0]), restitution=e)
+    system = jp.System([], colliders=[floor], constraints=[jp.HardConstraint(jp.Distance(L), jnp.array([0, 1]))])
+    ts = jnp.array([h, 0.2])
+    traj = jp.simulate(system, p, t1=0.2, dt=h, contact=jp.HardContact(), saveat=ts)
+    # Where the impulse acted: after the step, with the low end put back on the floor.
+    com, v_com, omega, expected = _rigid_bounce(np.asarray(traj.x[0]), m, u, e)
+    np.testing.assert_allclose(traj.v[0], expected, atol=1e-10)
+    if e == 1.0:
+        np.testing.assert_allclose(0.5 * np.sum(m[:, None] * np.asarray(traj.v[0]) ** 2), 0.5 * m.sum() * u**2, rtol=1e-10)
+    np.testing.assert_allclose(m @ np.asarray(traj.x[1]) / m.sum(), com + v_com * (0.2 - h), atol=1e-10)
+    if e == 0.5:
+        # The derivative through the impulses: the centre of mass's height at 0.2 s grows with
+        # the restitution as (0.2 - h) u / (1 + M (rho x n)^2 / I), by the closed form.
+        height = lambda e: m @ jp.simulate(eqx.tree_at(lambda s: s.colliders[0].contact.restitution, system, e), p,
+                                           t1=0.2, dt=h, contact=jp.HardContact()).x[-1, :, 1] / m.sum()
+        rho = np.asarray(traj.x[0]) - com
+        inertia = np.sum(m * np.sum(rho**2, axis=1))
+        np.testing.assert_allclose(jax.grad(height)(jnp.asarray(e)), (0.2 - h) * u / (1 + m.sum() * rho[0, 0]**2 / inertia),
+                                   rtol=1e-9)
+    # The length to 1 mm: the first-order step's drift on the turning rod and the low end put
+    # back onto the floor at the impact (0.6 mm), pulled back by the feedback gains.
+    assert abs(float(jnp.linalg.norm(traj.x[1, 1] - traj.x[1, 0])) - L) < 1e-3
+
+
+def test_a_rigid_rod_bounces_as_a_rigid_body_with_exact_impacts(x64):
+    # The same tilted rod with event-located impacts: the impact is found where the low end
+    # meets the floor, the rod is exactly rigid there, and afterwards, with no force acting, it
+    # flies as a rigid body: its centre of mass in a straight line at the impact's velocity, and
+    # the rod turning at the impact's angular velocity, both closed forms.
+    L, u, e, theta, y0 = 0.5, 1.0, 0.8, np.pi / 6, 0.05
+    m = np.array([0.3, 0.1])
+    x = np.array([[0.0, y0], [L * np.cos(theta), y0 + L * np.sin(theta)]])
+    p = jp.Particles(jnp.asarray(x), jnp.asarray([[0.0, -u], [0.0, -u]]), m=jnp.asarray(m))
+    floor = jp.Plane(jnp.zeros(2), jnp.array([0.0, 1.0]), restitution=e)
+    system = jp.System([], colliders=[floor], constraints=[jp.HardConstraint(jp.Distance(L), jnp.array([0, 1]))])
+    t_hit, t = y0 / u, 0.15
+    traj = jp.simulate(system, p, t1=t, dt=1e-3, contact=jp.ExactImpacts(max_impacts=2), saveat=jnp.array([t]))
+    com, v_com, omega, _ = _rigid_bounce(x - np.array([0.0, y0]), m, u, e)
+    np.testing.assert_allclose(float(traj.impacts[0]), t_hit, rtol=1e-9)
+    xs = np.asarray(traj.x[0])
+    np.testing.assert_allclose(m @ xs / m.sum(), com + v_com * (t - t_hit), atol=1e-7)
+    d = xs[1] - xs[0]
+    np.testing.assert_allclose(np.arctan2(d[1], d[0]), theta + omega * (t - t_hit), atol=1e-7)
+    np.testing.assert_allclose(np.linalg.norm(d), L, atol=1e-7)
+
+
 def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
     # 150 rigid links (more than the 128 solved densely by default): conjugate gradients on
     # J W Jᵀ, matrix-free, against the dense SVD solve of the same system.
@@ -307,13 +383,6 @@ def test_bad_constraints_raise_value_errors_naming_the_field():
         jp.System([gravity], constraints=[], constraint_solver="svd")
     with pytest.raises(ValueError, match="ProjectedSolver.iterations"):
         jp.ProjectedSolver(jp.SymplecticEuler(), iterations=0)
-    # The velocity-reset contact models do not solve the constraints' impulses: refused, not
-    # simulated with a reset that breaks the rods.
-    floor = jp.Plane(jnp.array([0.0, -1.0]), jnp.array([0.0, 1.0]))
-    rods = jp.System([gravity], colliders=[floor], constraints=[jp.HardConstraint(jp.Distance(1.0), jnp.array([0, 1]))])
-    for contact in (jp.HardContact(), jp.ExactImpacts()):
-        with pytest.raises(ValueError, match=f"contact={type(contact).__name__}.*constraints"):
-            jp.simulate(rods, jp.Particles(x), t1=0.1, dt=1e-3, contact=contact)
 
 
 def test_an_unconverged_multiplier_solve_is_a_failure_raised_or_returned():

@@ -49,6 +49,15 @@ def vector_field_of(terms, solver):
         f"{type(vf).__name__}; use jaxparticles.simulate, or diffrax.ODETerm(system.prepare(solver))")
 
 
+def hard_constraints_of(terms, solver):
+    """`(constraints, constraint_solver)` of the jaxparticles vector field inside diffrax
+    `terms`, or `(None, None)` for any other vector field (which has none)."""
+    if not _is_jaxparticles_field(_innermost_vector_field(terms)):
+        return None, None
+    field = vector_field_of(terms, solver)
+    return field.constraints, field.constraint_solver
+
+
 def position_rate(terms, t, y, args):
     r"""$\dot x$ at `(t, y)`: the first part of the vector field of `terms` at `y = (x, v)`.
 

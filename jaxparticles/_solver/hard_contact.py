@@ -3,8 +3,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .. import _constraints
 from .._validation import as_float
-from .base import AbstractPartitionedSolver
+from .base import AbstractPartitionedSolver, hard_constraints_of
 
 
 class HardContactEuler(AbstractPartitionedSolver):
@@ -20,6 +21,13 @@ class HardContactEuler(AbstractPartitionedSolver):
     3. **Colliding contact.** A particle with $d < \epsilon_x$ moving into the surface ($n\cdot v < 0$)
        has its velocity reflected, $v' = v_T - k_r v_N$ (with $k_r = 0$ for an approach slower than
        $\epsilon_v$: a landing), and a penetrating one is put back on the surface, $x \leftarrow x - d\,n$.
+
+    4. **Hard constraints** ([`jaxparticles.HardConstraint`][]), if the system has any: after a
+       step with a particle in resting or colliding contact, the velocities get the impulses of
+       the constraints and contacts together
+       ($v \leftarrow v + W A^\top\mu$ with $J v = 0$, each contact keeping its reset normal
+       velocity; see `jaxparticles._constraints.contact_impulse`): a rigid body of rods
+       bounces as a rigid body, its contact point with restitution $k_r$.
 
     $k_r$ is each collider's `restitution`, $k_f$ its `friction`. Colliders' soft-contact energies
     are not used. Everything is `jnp.where`, so the step stays `jit`-, `vmap`- and
@@ -58,12 +66,23 @@ class HardContactEuler(AbstractPartitionedSolver):
         free = args[1][:, None] > 0
         _, a = terms.vf(t0, y0, args)
         v = v0
+        touching = []
         for c in self.colliders:
-            v, a = self._resting(c, x0, v, a)
+            v, a, pushed = self._resting(c, x0, v, a)
+            touching.append(pushed)
         v1 = v + h * a * free
         x1 = x0 + h * v1
-        for c in self.colliders:
-            x1, v1 = self._colliding(c, x1, v1, free)
+        for k, c in enumerate(self.colliders):
+            x1, v1, hit = self._colliding(c, x1, v1, free)
+            touching[k] = (touching[k] | hit) & free[:, 0]
+        constraints, constraint_solver = hard_constraints_of(terms, self)
+        if constraints:
+            m = args[0]
+            active = jnp.stack(touching)
+            normals = jnp.stack([jax.vmap(c.normal)(x1) for c in self.colliders])
+            w = free[:, 0].astype(x1.dtype) / m
+            kicked = _constraints.contact_impulse(constraints, constraint_solver, x1, v1, w, normals, active)
+            v1 = jnp.where(jnp.any(active), kicked, v1)
         y1 = (x1, v1)
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
@@ -83,7 +102,7 @@ class HardContactEuler(AbstractPartitionedSolver):
         # A resting particle has no normal approach speed left (|n.v| < velocity_tol): drop it,
         # so that it stays where it came to rest instead of creeping into the surface.
         v = jnp.where(pushed[:, None], v - jnp.minimum(vn, 0.0)[:, None] * n, v)
-        return v, a + jnp.where(pushed[:, None], correction, 0.0)
+        return v, a + jnp.where(pushed[:, None], correction, 0.0), pushed
 
     def _colliding(self, c, x, v, free):
         d, n = self._geometry(c, x)
@@ -94,7 +113,7 @@ class HardContactEuler(AbstractPartitionedSolver):
         kr = jnp.where(vn > -self.velocity_tol, 0.0, c.contact.restitution)
         v_new = v - (1.0 + kr)[:, None] * vn[:, None] * n
         x_new = x - jnp.minimum(d, 0.0)[:, None] * n                  # back onto the surface
-        return jnp.where(hit[:, None], x_new, x), jnp.where(hit[:, None], v_new, v)
+        return jnp.where(hit[:, None], x_new, x), jnp.where(hit[:, None], v_new, v), hit
 
 
 HardContactEuler.__init__.__doc__ = None
