@@ -207,15 +207,20 @@ def _solve(lin: _Linearised, x, w, rhs):
     else:
         operator = lx.FunctionLinearOperator(lambda lam: lin.J(w[:, None] * lin.JT(lam)),
                                              jax.ShapeDtypeStruct((n,), x.dtype), tags)
-    # Scaled to a largest entry of 1 (the tolerances are then relative); no derivative flows
-    # through the scale: the solution does not depend on it.
-    scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs)))
+    return _scaled_solve(operator, rhs, lin.solver)
+
+
+def _scaled_solve(operator, rhs, solver):
+    """`operator⁻¹ rhs` (a pytree), solved for `rhs` scaled to a largest entry of 1, so that the
+    tolerances are relative; no derivative flows through the scale: the solution does not
+    depend on it. A solve that failed (unconverged, or non-finite from a blown-up state) gives
+    NaN, so that the state becomes non-finite: the one failure every driver raises, or returns
+    with throw=False."""
+    scale = jax.lax.stop_gradient(jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree.leaves(rhs)])))
     scale = jnp.where(scale > 0, scale, 1.0)
-    sol = lx.linear_solve(operator, rhs / scale, lin.solver, throw=False)
-    # A solve that failed (unconverged, or non-finite from a blown-up state) gives NaN, so that
-    # the state becomes non-finite: the one failure every driver raises, or returns with
-    # throw=False.
-    return jnp.where(sol.result == lx.RESULTS.successful, sol.value * scale, jnp.nan)
+    sol = lx.linear_solve(operator, jax.tree.map(lambda a: a / scale, rhs), solver, throw=False)
+    ok = sol.result == lx.RESULTS.successful
+    return jax.tree.map(lambda a: jnp.where(ok, a * scale, jnp.nan), sol.value)
 
 
 def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
@@ -293,11 +298,5 @@ def contact_impulse(constraints, solver, x, v, w, normals, active):
     shape = (jax.ShapeDtypeStruct((n_c,), x.dtype), jax.ShapeDtypeStruct(active.shape, x.dtype))
     operator = lx.FunctionLinearOperator(matrix, shape, (lx.symmetric_tag, lx.positive_semidefinite_tag))
     rhs = (-lin.J(v), jnp.zeros_like(active))
-    scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs[0])))
-    scale = jnp.where(scale > 0, scale, 1.0)
-    solve_with = solver_for(solver, n_c + active.size, x.size, x.dtype)
-    sol = lx.linear_solve(operator, (rhs[0] / scale, rhs[1]), solve_with, throw=False)
-    mu, nu = (a * scale for a in sol.value)
-    out = v + w[:, None] * apply_t(mu, nu)
-    # A failed solve gives NaN: the non-finite state every driver reports.
-    return jnp.where(sol.result == lx.RESULTS.successful, out, jnp.nan)
+    mu, nu = _scaled_solve(operator, rhs, solver_for(solver, n_c + active.size, x.size, x.dtype))
+    return v + w[:, None] * apply_t(mu, nu)
