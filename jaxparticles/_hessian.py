@@ -29,6 +29,7 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _kernels
@@ -83,6 +84,10 @@ class _Blocks(eqx.Module):
     def diagonal(self) -> Float[Array, "*pairs d"]:
         """Each block's diagonal."""
 
+    @abc.abstractmethod
+    def dense(self) -> Float[Array, "*pairs d d"]:
+        """Each block as a `d × d` matrix."""
+
 
 class _RadialBlocks(_Blocks):
     r"""$a\,\hat u \hat u^T + b\,(I - \hat u \hat u^T)$ per pair: `u` `(..., d)`, `along`,
@@ -99,6 +104,11 @@ class _RadialBlocks(_Blocks):
     def diagonal(self):
         return self.across[..., None] + (self.along - self.across)[..., None] * self.u * self.u
 
+    def dense(self):
+        outer = self.u[..., :, None] * self.u[..., None, :]
+        eye = jnp.eye(self.u.shape[-1], dtype=self.u.dtype)
+        return self.across[..., None, None] * eye + (self.along - self.across)[..., None, None] * outer
+
 
 class _DenseBlocks(_Blocks):
     B: Array  # (..., d, d)
@@ -108,6 +118,9 @@ class _DenseBlocks(_Blocks):
 
     def diagonal(self):
         return jnp.diagonal(self.B, axis1=-2, axis2=-1)
+
+    def dense(self):
+        return self.B
 
 
 def _hessian_times(total, l, direction):
@@ -178,6 +191,23 @@ class AbstractHessian(eqx.Module):
     def damping_diagonal(self) -> Float[Array, "N d"] | None:
         return None
 
+    def pair_blocks(self, alpha, beta) -> list[tuple[Array, Array, Array]]:
+        r"""The blocks of $\alpha\,$damping $+ \beta\,$stiffness pair by pair, as
+        `(i, j, B)`: particle indices `(P,)` and blocks `(P, d, d)`, each adding `B` at
+        `(i, i)` and `(j, j)` and `-B` at `(i, j)` and `(j, i)`; empty where the part has no
+        pairs (its products are then not in a coarse matrix built from these)."""
+        return []
+
+    def grid_shape(self) -> tuple[int, ...] | None:
+        """The grid the particles are laid out on (a grid interaction's `shape`), or `None`."""
+        return None
+
+
+def _combined(alpha, damping, beta, stiffness):
+    """`α damping + β stiffness` as dense blocks `(..., d, d)`."""
+    out = beta * stiffness.dense()
+    return out if damping is None else out + alpha * damping.dense()
+
 
 class PairHessian(AbstractHessian):
     """The projected per-pair blocks of a pair interaction `g` (see `stiffness_blocks`)."""
@@ -217,6 +247,9 @@ class PairHessian(AbstractHessian):
 
     def damping_diagonal(self):
         return None if self.damping is None else self._both_ends(self.damping.diagonal())
+
+    def pair_blocks(self, alpha, beta):
+        return [(self.g.pairs[:, 0], self.g.pairs[:, 1], _combined(alpha, self.damping, beta, self.stiffness))]
 
 
 class GridHessian(AbstractHessian):
@@ -269,6 +302,19 @@ class GridHessian(AbstractHessian):
     def damping_diagonal(self):
         return None if self.damping is None else self._both_ends(self.damping)
 
+    def pair_blocks(self, alpha, beta):
+        nodes = np.arange(self.n).reshape(self.g.shape)
+        damping = (None,) * len(self.stiffness) if self.damping is None else self.damping
+        out = []
+        for off, k, c in zip(self.g.offsets, self.stiffness, damping):
+            a, b = grid_region(self.g.shape, off)
+            B = _combined(alpha, c, beta, k)
+            out.append((nodes[a].ravel(), nodes[b].ravel(), B.reshape(-1, self.d, self.d)))
+        return out
+
+    def grid_shape(self):
+        return self.g.shape
+
 
 class AutodiffHessian(AbstractHessian):
     """The exact Hessians of summed potential energies (in `x`) and dissipations (in `v`), as
@@ -304,6 +350,14 @@ class Linearisation(eqx.Module):
 
     def damping_mv(self, p):
         return sum((h.damping_mv(p) for h in self.parts), jnp.zeros_like(p))
+
+    def pair_blocks(self, alpha, beta):
+        """Every part's `AbstractHessian.pair_blocks`, together."""
+        return [b for h in self.parts for b in h.pair_blocks(alpha, beta)]
+
+    def grid_shape(self):
+        """The grid of the first part that has one (`AbstractHessian.grid_shape`), or `None`."""
+        return next((s for h in self.parts if (s := h.grid_shape()) is not None), None)
 
     def diagonal(self, alpha, beta, like):
         """`α diag(damping) + β diag(stiffness)` `(N, d)` over the parts whose diagonals are

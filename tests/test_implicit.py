@@ -13,6 +13,7 @@ from scipy.optimize import minimize
 
 import jaxparticles as jp
 from jaxparticles._hessian import psd_part
+from jaxparticles._preconditioner import aggregates, coarse_matrix
 
 # Tolerances far below what the finite differences resolve.
 TIGHT = dict(rtol=1e-13, atol=1e-13, newton_rtol=1e-10, newton_atol=1e-11, max_cg_steps=2000)
@@ -233,6 +234,64 @@ def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver
     if isinstance(solver, jp.ImplicitEuler):  # (the same linear-solve rule for the others: checked once)
         forward = jax.jacfwd(lambda k: _loss((k, *base[1:], v0s[0]), solver, problem, diffrax.ForwardMode()))(base[0])
         np.testing.assert_allclose(forward, grads[0][0], rtol=1e-8)
+
+
+def _grid_cloth(nx, ny, k, layout="grid"):
+    return jp.scenes.cloth(nx, ny, mass=0.5, stiffness=k, damping=2.0, bend=True, layout=layout)
+
+
+def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64):
+    # A 20 x 12 grid cloth (blocks of 2 rows x 3 columns, 2 x 2 at the last column: 42
+    # aggregates), pinned at two corners, at a
+    # disturbed state (springs stretched and compressed, moving): the coarse matrix assembled
+    # from the pairs' blocks equals P^T S A S P with A the step matrix formed column by column
+    # from its matrix-free product, S the free particles and P the aggregates' prolongation.
+    p, system = _grid_cloth(20, 12, 3e3)
+    rng = np.random.default_rng(3)
+    x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
+    v = jnp.asarray(rng.normal(size=p.x.shape))
+    h = 1 / 60
+    N, d = x.shape
+    mask = jnp.asarray(p.free, x.dtype)
+    groups, G = aggregates(system.forces[1].shape)
+    assert G == 42 and np.bincount(groups).tolist() == ([6] * 6 + [4]) * 6
+
+    @jax.jit
+    def both(x, v):
+        lin = system.prepare(jp.ImplicitEuler()).linearise(x, v, p.m, 0.0)
+
+        def step_matrix(z):
+            z = z.reshape(N, d) * mask[:, None]
+            return ((p.m[:, None] * z + h * lin.damping_mv(z) + h * h * lin.stiffness_mv(z)) * mask[:, None]).ravel()
+
+        A = jax.vmap(step_matrix)(jnp.eye(N * d)).T
+        return A, coarse_matrix(lin.pair_blocks(h, h * h), jnp.asarray(groups), G, p.m, mask)
+
+    A, coarse = map(np.asarray, both(x, v))
+    P = np.kron(np.eye(G)[groups], np.eye(d))
+    np.testing.assert_allclose(coarse, P.T @ A @ P, rtol=1e-12, atol=1e-12 * np.abs(A).max())
+
+
+def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):
+    # The same stiff cloth on the grid path (the two-level preconditioner) and on the pair path
+    # (Jacobi's alone) takes the same implicit steps, and the gradient through the two-level
+    # solves equals central differences: the preconditioner changes iterations, not solutions.
+    tight = jp.ImplicitEuler(rtol=1e-12, atol=1e-12)
+    run = lambda system, p: jp.simulate(system, p, t1=0.5, dt=1 / 60, solver=tight).x[-1]
+    (p, grid), (_, pairs) = _grid_cloth(10, 10, 1e4), _grid_cloth(10, 10, 1e4, layout="pairs")
+
+    def loss(k):  # (the final positions as auxiliary output: one program for both)
+        families = len(grid.forces[1].offsets)
+        x = run(eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families), p)
+        return jnp.sum(x[:, 2]), x
+
+    both = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    k, e = 1e4, 10.0
+    (_, x), grad = both(k)
+    np.testing.assert_allclose(x, run(pairs, p), atol=1e-9)
+    value = lambda k: both(k)[0][0]
+    fd = (-value(k + 2 * e) + 8 * value(k + e) - 8 * value(k - e) + value(k - 2 * e)) / (12 * e)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
 
 
 def test_pinned_particles_stay_exactly_put_and_coincident_particles_stay_finite():

@@ -40,6 +40,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .._preconditioner import coarse_correction
 from .base import AbstractPartitionedSolver, vector_field_of
 
 
@@ -107,12 +108,18 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # are invariant to a constant factor of the preconditioner; lineax's breakdown test is
         # not (it compares p·Ap with r·Pr against 100 n eps, which a well-posed but stiff
         # system's smooth modes fall below).
+        # On a grid cloth, the coarse correction of the two-level preconditioner is added
+        # (`jaxparticles._preconditioner`): it removes the smooth modes that Jacobi leaves.
         lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
         boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
-        operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0),
-                                             tags=(lx.symmetric_tag, lx.positive_semidefinite_tag))
-        preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal),
-                                                 (lx.symmetric_tag, lx.positive_semidefinite_tag))
+        tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+        operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0), tags=tags)
+        coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0])
+        if coarse is None:
+            preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal), tags)
+        else:
+            preconditioner = lx.FunctionLinearOperator(lambda r: boost * (r / diagonal + coarse(r)),
+                                                       jax.eval_shape(lambda: f0), tags=tags)
         rtol, atol, _, _ = self._tolerances(f0.dtype)
         cg = lx.CG(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
 
