@@ -35,6 +35,25 @@ DEFAULT_DAMPING = 20.0
 # Up to this many scalar constraints the multipliers are solved densely (SVD), beyond them
 # matrix-free (`solver_for`).
 DENSE_LIMIT = 128
+# Conjugate gradients on constraints whose J W Jᵀ is banded this narrowly or less (a chain:
+# 1) are preconditioned by the band's own factorisation (`_band_preconditioner`).
+BAND_LIMIT = 8
+
+
+def _row_band(indices) -> int | None:
+    """The largest `|i - j|` over rows `i`, `j` of `(M, k)` `indices` that share a particle
+    (0 for `(k,)`: one constraint), or `None` for traced indices."""
+    idx = concrete(indices)
+    if idx is None:
+        return None
+    rows = np.atleast_2d(idx)
+    n = int(rows.max()) + 1 if rows.size else 0
+    lo, hi = np.full(n, rows.shape[0], dtype=np.int64), np.full(n, -1, dtype=np.int64)
+    row = np.repeat(np.arange(rows.shape[0]), rows.shape[1])
+    np.minimum.at(lo, rows.ravel(), row)
+    np.maximum.at(hi, rows.ravel(), row)
+    used = hi >= 0
+    return int(np.max(hi[used] - lo[used])) if np.any(used) else 0
 
 
 class HardConstraint(eqx.Module):
@@ -64,6 +83,9 @@ class HardConstraint(eqx.Module):
     indices: Int[Array, "*M k"]
     stiffness: Float[Array, "*M"]
     damping: Float[Array, "*M"]
+    # The largest row distance between two constraints that share a particle, from the indices
+    # as given (None if they were traced): what makes J W Jᵀ banded (`_band_preconditioner`).
+    row_band: int | None = eqx.field(static=True)
 
     def __init__(self, fn, indices, *, stiffness=DEFAULT_STIFFNESS, damping=DEFAULT_DAMPING):
         self.fn = wrap_fn(fn, "HardConstraint.fn")
@@ -71,6 +93,7 @@ class HardConstraint(eqx.Module):
         if indices.ndim not in (1, 2) or indices.shape[-1] == 0:
             raise ValueError(f"HardConstraint.indices: expected shape (k,) or (M, k), got shape {indices.shape}")
         self.indices = indices
+        self.row_band = _row_band(indices)
         shape = indices.shape[:-1]
         for name, value in (("stiffness", stiffness), ("damping", damping)):
             a = check_scalar_or(as_float(value, f"HardConstraint.{name}", sign="nonnegative"), shape,
@@ -154,7 +177,9 @@ def solver_for(solver, n: int, coordinates: int, dtype) -> lx.AbstractLinearSolv
       carry: in float32 it can return a wrong λ as converged, where conjugate gradients
       report the failure.
 
-    The iterative ones take at most `10 n` iterations."""
+    The iterative ones take at most `10 n` iterations. Conjugate gradients (the default or a
+    `lineax.CG` passed) on one constraint object whose `J W Jᵀ` is banded within `BAND_LIMIT`
+    (a chain) are preconditioned by the band (`_band_preconditioner`)."""
     if solver is not None:
         return solver
     if n <= DENSE_LIMIT:
@@ -178,6 +203,7 @@ class _Linearised(NamedTuple):
     JT: Callable  # λ (n_c,) -> Jᵀ λ (N, d)
     solver: lx.AbstractLinearSolver
     matrix: Array | None  # J as a dense (n_c, N d) matrix, for a dense solver; else None
+    band: int | None = None  # J W Jᵀ's half-bandwidth, for conjugate gradients within BAND_LIMIT
 
 
 def _linearise(constraints, solver, x) -> _Linearised:
@@ -193,7 +219,86 @@ def _linearise(constraints, solver, x) -> _Linearised:
         Jm = jax.vmap(JT)(jnp.eye(c.shape[0], dtype=x.dtype)).reshape(c.shape[0], -1)  # row i is Jᵀ e_i
         return _Linearised(c, shapes, lambda u: Jm @ jnp.ravel(u), lambda lam: (Jm.T @ lam).reshape(x.shape),
                            solver, Jm)
-    return _Linearised(c, shapes, J, JT, solver, None)
+    band = _bandwidth(constraints, shapes) if isinstance(solver, lx.CG) else None
+    return _Linearised(c, shapes, J, JT, solver, None, band if band is not None and band <= BAND_LIMIT else None)
+
+
+def _bandwidth(constraints, shapes) -> int | None:
+    """The half-bandwidth of `J W Jᵀ` in the stacked scalar constraints: outside it `J W Jᵀ` is
+    zero. Known for one constraint object whose indices were concrete when it was built
+    (`HardConstraint.row_band`): constraints `Δ` rows apart share no particle beyond its row
+    band, and each row has `each` scalar values, so the band is `(row_band + 1) each - 1`."""
+    if len(constraints) != 1 or constraints[0].row_band is None:
+        return None
+    h, shape = constraints[0], shapes[0]
+    if h.indices.ndim == 1:
+        return int(np.prod(shape)) - 1
+    each = int(np.prod(shape[1:]))
+    return (h.row_band + 1) * each - 1
+
+
+def _band_preconditioner(matvec, n: int, b: int, dtype) -> lx.AbstractLinearOperator:
+    r"""$(L D L^\top)^{-1}$ for the `n × n` symmetric matrix of `matvec` whose half-bandwidth
+    is `b`: its band read off `2b + 1` products (with the sums of every `(2b+1)`-th unit
+    vector), factorised in `O(n b²)` (a chain's tridiagonal `J W Jᵀ`: three products and a
+    linear-time factorisation). In float64 it is about the exact inverse; in float32 its
+    assembled entries are rounded, so conjugate gradients on the matrix-free products refine
+    its solution in a few iterations. Pivots that vanish (a row without a free particle) are
+    replaced by the row's diagonal or 1, so the preconditioner is positive definite. No
+    derivative flows through it: it changes iterations, not the solution."""
+    w = 2 * b + 1
+    i = jnp.arange(n)
+    probes = jax.vmap(matvec)(jnp.stack([(i % w == r).astype(dtype) for r in range(w)]))  # (w, n)
+    # lower[i, k] = A[i, i - b + k], k = 0 .. b (k = b: the diagonal)
+    lower = jnp.stack([jnp.where(i - b + k >= 0, probes[(i - b + k) % w, i], 0.0) for k in range(b + 1)], axis=1)
+    L, D = _ldl(jax.lax.stop_gradient(lower))
+
+    def solve(r):
+        if b == 0:
+            return r / D
+        y = jax.lax.scan(lambda prev, row: _shift_in(prev, row[1] - jnp.dot(row[0], prev)), jnp.zeros(b, dtype),
+                         (L, r))[1]
+        # Lᵀ x = y / D, from the last row: x_i = z_i - Σ_{t=1..b} L[i + t, i] x_{i + t}
+        later = jnp.concatenate([L, jnp.zeros((b, b), dtype)])
+        below = jnp.stack([later[1 + t:1 + t + n, b - 1 - t] for t in range(b)], axis=1)  # L[i + 1 + t, i]
+        x = jax.lax.scan(lambda nxt, row: _shift_out(nxt, row[1] - jnp.dot(row[0], nxt)), jnp.zeros(b, dtype),
+                         (below, y / D), reverse=True)[1]
+        return x
+
+    return lx.FunctionLinearOperator(solve, jax.ShapeDtypeStruct((n,), dtype),
+                                     (lx.symmetric_tag, lx.positive_semidefinite_tag))
+
+
+def _shift_in(window, value):
+    """The window of the last `b` values, with `value` appended; and `value`."""
+    return jnp.concatenate([window[1:], value[None]]), value
+
+
+def _shift_out(window, value):
+    """The window of the next `b` values, with `value` put first; and `value`."""
+    return jnp.concatenate([value[None], window[:-1]]), value
+
+
+def _ldl(lower):
+    """`L` (the `b` entries left of each row's diagonal, `L[i, jj] = L_{i, i-b+jj}`) and `D` of
+    the band `lower` `(n, b + 1)` (`A[i, i-b+k]`), row by row (`lax.scan`)."""
+    n, b = lower.shape[0], lower.shape[1] - 1
+    dtype = lower.dtype
+    tiny = 1e3 * jnp.finfo(dtype).eps
+
+    def row(carry, a):
+        Lw, Dw = carry  # the last b rows of L (each its own b entries) and their pivots
+        Li = jnp.zeros(b, dtype)
+        for jj in range(b):  # column j = i - b + jj
+            s = a[jj] - sum(Li[kk] * Lw[jj, kk - jj + b] * Dw[kk] for kk in range(jj))
+            Li = Li.at[jj].set(jnp.where(Dw[jj] > 0, s / jnp.where(Dw[jj] > 0, Dw[jj], 1.0), 0.0))
+        diag = a[b]
+        Di = diag - jnp.sum(Li * Li * Dw)
+        Di = jnp.where(Di > tiny * jnp.abs(diag), Di, jnp.where(diag > 0, diag, 1.0))
+        return (jnp.concatenate([Lw[1:], Li[None]]), jnp.concatenate([Dw[1:], Di[None]])), (Li, Di)
+
+    _, (L, D) = jax.lax.scan(row, (jnp.zeros((b, b), dtype), jnp.zeros(b, dtype)), lower)
+    return L, D
 
 
 def _solve(lin: _Linearised, x, w, rhs):
@@ -207,10 +312,13 @@ def _solve(lin: _Linearised, x, w, rhs):
     else:
         operator = lx.FunctionLinearOperator(lambda lam: lin.J(w[:, None] * lin.JT(lam)),
                                              jax.ShapeDtypeStruct((n,), x.dtype), tags)
-    return _scaled_solve(operator, rhs, lin.solver)
+    options = {}
+    if lin.band is not None:
+        options["preconditioner"] = _band_preconditioner(operator.mv, n, lin.band, x.dtype)
+    return _scaled_solve(operator, rhs, lin.solver, options)
 
 
-def _scaled_solve(operator, rhs, solver):
+def _scaled_solve(operator, rhs, solver, options=None):
     """`operator⁻¹ rhs` (a pytree), solved for `rhs` scaled to a largest entry of 1, so that the
     tolerances are relative; no derivative flows through the scale: the solution does not
     depend on it. A solve that failed (unconverged, or non-finite from a blown-up state) gives
@@ -218,7 +326,7 @@ def _scaled_solve(operator, rhs, solver):
     with throw=False."""
     scale = jax.lax.stop_gradient(jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree.leaves(rhs)])))
     scale = jnp.where(scale > 0, scale, 1.0)
-    sol = lx.linear_solve(operator, jax.tree.map(lambda a: a / scale, rhs), solver, throw=False)
+    sol = lx.linear_solve(operator, jax.tree.map(lambda a: a / scale, rhs), solver, options=options, throw=False)
     ok = sol.result == lx.RESULTS.successful
     return jax.tree.map(lambda a: jnp.where(ok, a * scale, jnp.nan), sol.value)
 

@@ -183,7 +183,8 @@ class System(eqx.Module):
         redundant constraints) up to 128 scalar constraints; beyond them matrix-free:
         in float64 with more scalar constraints than coordinates `N d` (then redundant),
         `lineax.LSMR` (least squares, eps^(3/4) tolerances); else `lineax.CG` at sqrt(eps)
-        relative tolerance.
+        relative tolerance, preconditioned by `J W Jᵀ`'s own band where one constraint object
+        is a chain (rows that share particles at most 8 apart, as a rope's links).
 
     A `System` is a pytree: its float fields (stiffness, damping, g, …) are leaves that
     `jax.grad`, `jax.vmap` and optimisers see; index arrays ride along as integer leaves.

@@ -295,17 +295,73 @@ def test_a_rigid_rod_bounces_as_a_rigid_body_with_exact_impacts(x64):
 
 def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
     # 150 rigid links (more than the 128 solved densely by default): conjugate gradients on
-    # J W Jᵀ, matrix-free, against the dense SVD solve of the same system.
-    n, link = 151, 0.02
-    x = jnp.stack([link * jnp.arange(n), jnp.zeros(n)], axis=1)
-    links = jp.HardConstraint(jp.Distance(link), jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1))
+    # J W Jᵀ, matrix-free and preconditioned by its band, against the dense SVD solve of the
+    # same system; and the derivative of the height of the links near the pin (which swing down
+    # about it) with respect to the link length, through the preconditioned solves, against
+    # central differences.
+    n = 151
+    x = jnp.stack([0.02 * jnp.arange(n), jnp.zeros(n)], axis=1)
     p = jp.Particles(x, m=0.01, pinned=[0])
     forces = [jp.Gravity(jnp.array([0.0, -G]))]
-    run = lambda solver: jp.simulate(jp.System(forces, constraints=[links], constraint_solver=solver), p, t1=0.1, dt=1e-3,
-                                     solver=jp.VelocityVerlet())
-    free, dense = run(None), run(lx.SVD())
-    np.testing.assert_allclose(free.x[-1], dense.x[-1], atol=1e-9)
-    assert float(jnp.min(free.x[-1, 1:, 1])) < -1e-3  # it fell
+    pairs = jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1)
+
+    def run(link, solver=None):
+        system = jp.System(forces, constraints=[jp.HardConstraint(jp.Distance(link), pairs)], constraint_solver=solver)
+        return jp.simulate(system, eqx.tree_at(lambda q: q.x, p, p.x * link / 0.02), t1=0.1, dt=1e-3,
+                           solver=jp.VelocityVerlet()).x[-1]
+
+    free, dense = run(0.02), run(0.02, lx.SVD())
+    np.testing.assert_allclose(free, dense, atol=1e-9)
+    assert float(jnp.min(free[1:, 1])) < -1e-3  # it fell
+    height = lambda link: jnp.sum(run(link)[:20, 1])
+    e = 1e-6
+    grad = jax.jit(jax.grad(height))(0.02)
+    assert abs(float(grad)) > 1.0
+    np.testing.assert_allclose(grad, (height(0.02 + e) - height(0.02 - e)) / (2 * e), rtol=1e-6)
+
+
+def _thousand_link_rope(hanging: bool):
+    """1001 particles of 10 g on 1000 rigid links of 1 cm, pinned at the first: hanging straight
+    down at rest, or lying horizontal and swinging with velocities sin(0.1 k) across it."""
+    n, link = 1001, 0.01
+    k = jnp.arange(n)
+    if hanging:
+        x, v = jnp.stack([jnp.zeros(n), -link * k], axis=1), jnp.zeros((n, 2))
+    else:
+        x, v = jnp.stack([link * k, jnp.zeros(n)], axis=1), jnp.stack([jnp.zeros(n), jnp.sin(0.1 * k)], axis=1)
+    links = jp.HardConstraint(jp.Distance(link), jnp.stack([k[:-1], k[1:]], axis=1))
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[links])
+    return system, jp.Particles(x, v, m=0.01, pinned=[0])
+
+
+def _rope_multipliers(hanging):
+    system, p = _thousand_link_rope(hanging)
+    return np.asarray(jax.jit(lambda p: system.multipliers(p)[0])(p), dtype=np.float64), system, p
+
+
+def test_a_thousand_link_rope_holds_in_float32_and_float64():
+    # A chain's J W Jᵀ is tridiagonal, its condition number of order n² (1e6 here): conjugate
+    # gradients preconditioned by its own band factorisation. Hanging at rest, every link
+    # carries the weight of the 1000 - k particles below it, T_k = m g (1000 - k), and λ = -T;
+    # swinging, the float32 multipliers match float64's, and the accelerations they give keep
+    # every link's length (C̈ = 0) to float32's rounding.
+    tension = 0.01 * G * (1000 - np.arange(1000))
+    lam32, _, _ = _rope_multipliers(hanging=True)
+    np.testing.assert_allclose(-lam32, tension, rtol=0, atol=1e-4 * tension.max())
+    swing32, system, p = _rope_multipliers(hanging=False)
+    with jax.enable_x64(True):
+        lam64, _, _ = _rope_multipliers(hanging=True)
+        np.testing.assert_allclose(-lam64, tension, rtol=1e-10, atol=1e-10 * tension.max())
+        swing64, _, _ = _rope_multipliers(hanging=False)
+    assert np.all(np.isfinite(swing32))
+    np.testing.assert_allclose(swing32, swing64, rtol=0, atol=1e-3 * np.abs(swing64).max())
+    # C̈ = J a + J̇ ẋ for the float32 accelerations: zero to float32's rounding of the largest
+    # term of an acceleration, a link's pull |λ|/m (tensions reach 2.5 kN on 10 g particles:
+    # 2.5e5 m/s², where neighbouring pulls nearly cancel).
+    a = jax.jit(lambda p: system.acceleration(0.0, p.x, p.v, p.m, p.free))(p)
+    values = lambda x: system.constraints[0].values(x)
+    c_ddot = jax.jvp(lambda x: jax.jvp(values, (x,), (p.v,))[1], (p.x,), (p.v,))[1] + jax.jvp(values, (p.x,), (a,))[1]
+    assert float(jnp.max(jnp.abs(c_ddot))) < 1e-5 * np.abs(swing32).max() / 0.01
 
 
 def test_stiff_springs_converge_to_rigid_rods(x64):
