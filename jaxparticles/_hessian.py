@@ -174,8 +174,9 @@ def _columns(total, l):
 class AbstractHessian(eqx.Module):
     r"""One force's (or a group of forces') part of a linearisation: products with a symmetric
     approximation of the stiffness $\partial^2 U/\partial x^2$ and of the damping
-    $\partial^2 D/\partial v^2$, each `(N, d) -> (N, d)`, and their diagonals (for a Jacobi
-    preconditioner; `None` where unknown)."""
+    $\partial^2 D/\partial v^2$, each `(N, d) -> (N, d)`, their diagonals (for a Jacobi
+    preconditioner; `None` where unknown) and their pairs' blocks (for the two-level one,
+    `jaxparticles._preconditioner`)."""
 
     @abc.abstractmethod
     def stiffness_mv(self, p: Float[Array, "N d"]) -> Float[Array, "N d"]:

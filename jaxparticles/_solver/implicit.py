@@ -17,7 +17,9 @@ with $\tilde K \approx \partial^2 U/\partial x^2$ and $\tilde D \approx \partial
 the system's linearisation (`System.prepare(...).linearise`: Hessian-vector products of the
 declared energies, each pair's block projected to positive semi-definite). The matrix is then
 symmetric positive definite and is solved by conjugate gradients (`lineax.CG`) with a Jacobi
-preconditioner, never formed. Pinned particles get $\Delta v = 0$ exactly: the system is solved
+preconditioner, never formed; where a grid interaction lays out every particle, the
+preconditioner is two-level, with a coarse correction on blocks of the grid
+(`jaxparticles._preconditioner`). Pinned particles get $\Delta v = 0$ exactly: the system is solved
 on the free particles only (the identity on the pinned ones — Baraff–Witkin's filter).
 
 With `newton=True` the nonlinear equations are solved instead, by Newton's method
