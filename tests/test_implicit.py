@@ -273,22 +273,22 @@ def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64)
 
 
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):
-    # The same stiff cloth on the grid path (the two-level preconditioner) and on the pair path
-    # (Jacobi's alone) takes the same implicit steps, and the gradient through the two-level
+    # A stiff 10 x 10 grid cloth stepped with the two-level preconditioner (blocks of 2 x 2) and
+    # with Jacobi's alone takes the same implicit steps, and the gradient through the two-level
     # solves equals central differences: the preconditioner changes iterations, not solutions.
-    tight = jp.ImplicitEuler(rtol=1e-12, atol=1e-12)
-    run = lambda system, p: jp.simulate(system, p, t1=0.5, dt=1 / 60, solver=tight).x[-1]
-    (p, grid), (_, pairs) = _grid_cloth(10, 10, 1e4), _grid_cloth(10, 10, 1e4, layout="pairs")
+    run = lambda system, two_level: jp.simulate(system, p, t1=0.5, dt=1 / 60, solver=jp.ImplicitEuler(
+        rtol=1e-12, atol=1e-12, two_level=two_level)).x[-1]
+    p, grid = _grid_cloth(10, 10, 1e4)
 
     def loss(k):  # (the final positions as auxiliary output: one program for both)
         families = len(grid.forces[1].offsets)
-        x = run(eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families), p)
+        x = run(eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families), True)
         return jnp.sum(x[:, 2]), x
 
     both = jax.jit(jax.value_and_grad(loss, has_aux=True))
     k, e = 1e4, 10.0
     (_, x), grad = both(k)
-    np.testing.assert_allclose(x, run(pairs, p), atol=1e-9)
+    np.testing.assert_allclose(x, run(grid, False), atol=1e-9)
     value = lambda k: both(k)[0][0]
     fd = (-value(k + 2 * e) + 8 * value(k + e) - 8 * value(k - e) + value(k - 2 * e)) / (12 * e)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
@@ -358,6 +358,6 @@ def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_sett
     np.testing.assert_allclose(sol.ys[0][-1], traj.x[-1], rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="needs a jaxparticles vector field"):
         diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, args: y), solver, 0.0, 0.1, 0.01, (p.x, p.v), (p.m, p.free))
-    for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5)):
+    for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5), dict(two_level="yes")):
         with pytest.raises(ValueError, match=next(iter(bad))):
             jp.ImplicitEuler(**bad)

@@ -43,6 +43,12 @@ import numpy as np
 import optimistix as optx
 
 from .._preconditioner import coarse_correction
+
+# Particles from which a grid cloth's steps use the two-level preconditioner by default (about
+# 32 particles an aggregate). Measured at dt = 1/60 s: a 64 x 64 cloth at k = 1e5 N/m is twice
+# as fast with it; an 8 x 8 cloth twice as fast without; a 32 x 32 cloth about as fast either
+# way (a little faster with it at 1e5, slower at 1e6).
+MIN_TWO_LEVEL = 2048
 from .base import AbstractPartitionedSolver, vector_field_of
 
 
@@ -62,6 +68,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     rtol: float | None = None
     atol: float | None = None
     max_cg_steps: int = 1000
+    two_level: bool | None = None  # None: on grids of at least MIN_TWO_LEVEL particles
     iterations: int | None = None  # None: the method's own default (`default_iterations`)
     newton: bool = False
     newton_rtol: float | None = None
@@ -73,6 +80,8 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             value = getattr(self, name)
             if value is not None and isinstance(value, (int, float)) and not value > 0:
                 raise ValueError(f"{type(self).__name__}.{name}: expected a tolerance > 0, got {value!r}")
+        if self.two_level is not None and not isinstance(self.two_level, bool):
+            raise ValueError(f"{type(self).__name__}.two_level: expected True, False or None, got {self.two_level!r}")
         for name in ("max_cg_steps", "max_newton_steps", "iterations"):
             value = getattr(self, name)
             if name == "iterations" and value is None:
@@ -112,11 +121,14 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # system's smooth modes fall below).
         # On a grid cloth, the coarse correction of the two-level preconditioner is added
         # (`jaxparticles._preconditioner`): it removes the smooth modes that Jacobi leaves.
+        # By default only from MIN_TWO_LEVEL particles: on smaller cloths Jacobi needs few
+        # iterations, and assembling and factorising the coarse matrix each step costs more.
         lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
         boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
         tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
         operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0), tags=tags)
-        coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0])
+        use = self.two_level if self.two_level is not None else m.shape[0] >= MIN_TWO_LEVEL
+        coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0]) if use else None
         if coarse is None:
             preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal), tags)
         else:
@@ -228,6 +240,10 @@ class ImplicitEuler(AbstractImplicitSolver):
         the dtype: `3.5e-4` in float32 (tighter stagnates in float32 rounding), `1.5e-8` in
         float64.
     - `max_cg_steps`: conjugate-gradient iterations a step before the step fails. Default 1000.
+    - `two_level`: the two-level preconditioner (a coarse correction on blocks of the grid, see
+        `jaxparticles._preconditioner`) for systems whose particles a grid interaction lays
+        out: `True` always, `False` never (Jacobi's alone), `None` (default) from 2048
+        particles on, where it pays for its set-up each step.
     - `newton`: iterate to the exact implicit step. Default `False`.
     - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$
         and on the Jacobi-scaled residual. Defaults `sqrt(eps)`, and `1e-3 sqrt(eps)` m/s or 10x
