@@ -17,10 +17,11 @@ with $\tilde K \approx \partial^2 U/\partial x^2$ and $\tilde D \approx \partial
 the system's linearisation (`System.prepare(...).linearise`: Hessian-vector products of the
 declared energies, each pair's block projected to positive semi-definite). The matrix is then
 symmetric positive definite and is solved by conjugate gradients (`lineax.CG`) with a Jacobi
-preconditioner, never formed; where a grid interaction lays out every particle, the
-preconditioner is two-level, with a coarse correction on blocks of the grid
-(`jaxparticles._preconditioner`). Pinned particles get $\Delta v = 0$ exactly: the system is solved
-on the free particles only (the identity on the pinned ones — Baraff–Witkin's filter).
+preconditioner, never formed; where a grid interaction lays out every particle (by default
+from `MIN_TWO_LEVEL` particles), the preconditioner is two-level, with a coarse correction on
+blocks of the grid (`jaxparticles._preconditioner`). Pinned particles get $\Delta v = 0$
+exactly: the system is solved on the free particles only (the identity on the pinned ones —
+Baraff–Witkin's filter).
 
 With `newton=True` the nonlinear equations are solved instead, by Newton's method
 (`optimistix.Newton`, exact Jacobian by `jax.linearize`, `lineax.GMRES`), started from the
@@ -45,9 +46,9 @@ import optimistix as optx
 from .._preconditioner import coarse_correction
 
 # Particles from which a grid cloth's steps use the two-level preconditioner by default (about
-# 32 particles an aggregate). Measured at dt = 1/60 s: a 64 x 64 cloth at k = 1e5 N/m is twice
-# as fast with it; an 8 x 8 cloth twice as fast without; a 32 x 32 cloth about as fast either
-# way (a little faster with it at 1e5, slower at 1e6).
+# 32 particles an aggregate). Below, Jacobi needs few iterations and the coarse matrix's
+# assembly and factorisation each step cost more than they save; about a 32 x 32 cloth the
+# two balance (see the solvers guide).
 MIN_TWO_LEVEL = 2048
 from .base import AbstractPartitionedSolver, vector_field_of
 
