@@ -252,15 +252,16 @@ def _band_preconditioner(matvec, n: int, b: int, dtype) -> lx.AbstractLinearOper
     # lower[i, k] = A[i, i - b + k], k = 0 .. b (k = b: the diagonal)
     lower = jnp.stack([jnp.where(i - b + k >= 0, probes[(i - b + k) % w, i], 0.0) for k in range(b + 1)], axis=1)
     L, D = _ldl(jax.lax.stop_gradient(lower))
+    # For Lᵀ x = z, from the last row: x_i = z_i - Σ_{t=1..b} L[i + t, i] x_{i + t}; below[i, t-1]
+    # is L[i + t, i] (once here, not in every iteration's solve).
+    later = jnp.concatenate([L, jnp.zeros((b, b), dtype)])
+    below = jnp.stack([later[1 + t:1 + t + n, b - 1 - t] for t in range(b)], axis=1) if b else None
 
     def solve(r):
         if b == 0:
             return r / D
         y = jax.lax.scan(lambda prev, row: _shift_in(prev, row[1] - jnp.dot(row[0], prev)), jnp.zeros(b, dtype),
                          (L, r))[1]
-        # Lᵀ x = y / D, from the last row: x_i = z_i - Σ_{t=1..b} L[i + t, i] x_{i + t}
-        later = jnp.concatenate([L, jnp.zeros((b, b), dtype)])
-        below = jnp.stack([later[1 + t:1 + t + n, b - 1 - t] for t in range(b)], axis=1)  # L[i + 1 + t, i]
         x = jax.lax.scan(lambda nxt, row: _shift_out(nxt, row[1] - jnp.dot(row[0], nxt)), jnp.zeros(b, dtype),
                          (below, y / D), reverse=True)[1]
         return x

@@ -44,13 +44,13 @@ import numpy as np
 import optimistix as optx
 
 from .._preconditioner import coarse_correction
+from .base import AbstractPartitionedSolver, vector_field_of
 
 # Particles from which a grid cloth's steps use the two-level preconditioner by default (about
 # 32 particles an aggregate). Below, Jacobi needs few iterations and the coarse matrix's
 # assembly and factorisation each step cost more than they save; about a 32 x 32 cloth the
 # two balance (see the solvers guide).
 MIN_TWO_LEVEL = 2048
-from .base import AbstractPartitionedSolver, vector_field_of
 
 
 class AbstractImplicitSolver(AbstractPartitionedSolver):
@@ -120,21 +120,20 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # are invariant to a constant factor of the preconditioner; lineax's breakdown test is
         # not (it compares p·Ap with r·Pr against 100 n eps, which a well-posed but stiff
         # system's smooth modes fall below).
-        # On a grid cloth, the coarse correction of the two-level preconditioner is added
-        # (`jaxparticles._preconditioner`): it removes the smooth modes that Jacobi leaves.
-        # By default only from MIN_TWO_LEVEL particles: on smaller cloths Jacobi needs few
-        # iterations, and assembling and factorising the coarse matrix each step costs more.
+        # On a grid cloth (by default from MIN_TWO_LEVEL particles) the coarse correction of the
+        # two-level preconditioner is added (`jaxparticles._preconditioner`): it removes the
+        # smooth modes that Jacobi leaves.
         lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
         boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
         tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
-        operator = lx.FunctionLinearOperator(matrix, jax.eval_shape(lambda: f0), tags=tags)
+        struct = jax.eval_shape(lambda: f0)
+        operator = lx.FunctionLinearOperator(matrix, struct, tags=tags)
         use = self.two_level if self.two_level is not None else m.shape[0] >= MIN_TWO_LEVEL
         coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0]) if use else None
         if coarse is None:
             preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal), tags)
         else:
-            preconditioner = lx.FunctionLinearOperator(lambda r: boost * (r / diagonal + coarse(r)),
-                                                       jax.eval_shape(lambda: f0), tags=tags)
+            preconditioner = lx.FunctionLinearOperator(lambda r: boost * (r / diagonal + coarse(r)), struct, tags=tags)
         rtol, atol, _, _ = self._tolerances(f0.dtype)
         cg = lx.CG(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
 
