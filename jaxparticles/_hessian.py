@@ -29,7 +29,6 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float
 
 from . import _kernels
@@ -199,6 +198,13 @@ class AbstractHessian(eqx.Module):
         pairs (its products are then not in a coarse matrix built from these)."""
         return []
 
+    def grid_blocks(self, alpha, beta) -> list[tuple[tuple[int, ...], tuple[int, ...], Array]]:
+        r"""A grid interaction's blocks of $\alpha\,$damping $+ \beta\,$stiffness, family by
+        family, as `(shape, offset, B)`: `B` `(*region, d, d)` for the pairs from each node of
+        the region (`grid_region(shape, offset)`) to its neighbour at `offset`, each adding
+        as a pair block does (`pair_blocks`); empty for other parts."""
+        return []
+
     def grid_shape(self) -> tuple[int, ...] | None:
         """The grid the particles are laid out on (a grid interaction's `shape`), or `None`."""
         return None
@@ -303,15 +309,9 @@ class GridHessian(AbstractHessian):
     def damping_diagonal(self):
         return None if self.damping is None else self._both_ends(self.damping)
 
-    def pair_blocks(self, alpha, beta):
-        nodes = np.arange(self.n).reshape(self.g.shape)
+    def grid_blocks(self, alpha, beta):
         damping = (None,) * len(self.stiffness) if self.damping is None else self.damping
-        out = []
-        for off, k, c in zip(self.g.offsets, self.stiffness, damping):
-            a, b = grid_region(self.g.shape, off)
-            B = _combined(alpha, c, beta, k)
-            out.append((nodes[a].ravel(), nodes[b].ravel(), B.reshape(-1, self.d, self.d)))
-        return out
+        return [(self.g.shape, off, _combined(alpha, c, beta, k)) for off, k, c in zip(self.g.offsets, self.stiffness, damping)]
 
     def grid_shape(self):
         return self.g.shape
@@ -355,6 +355,10 @@ class Linearisation(eqx.Module):
     def pair_blocks(self, alpha, beta):
         """Every part's `AbstractHessian.pair_blocks`, together."""
         return [b for h in self.parts for b in h.pair_blocks(alpha, beta)]
+
+    def grid_blocks(self, alpha, beta):
+        """Every part's `AbstractHessian.grid_blocks`, together."""
+        return [b for h in self.parts for b in h.grid_blocks(alpha, beta)]
 
     def grid_shape(self):
         """The grid of the first part that has one (`AbstractHessian.grid_shape`), or `None`."""

@@ -16,10 +16,13 @@ symmetric positive definite, so conjugate gradients stay conjugate gradients (Va
 Brezina, *Algebraic multigrid by smoothed aggregation*, Computing 56, 1996, for aggregation;
 Toselli & Widlund, *Domain Decomposition Methods*, 2005, for additive two-level methods).
 
-$A_c$ is assembled from the pairs' own blocks (`AbstractHessian.pair_blocks`) and the
-masses, without products with $A$: a pair inside one group adds nothing, a pair across two
-groups adds its block to both groups' diagonal and subtracts it between them. Parts of the
-linearisation that are not pair blocks (a collider's penalty, drag) are in $A$ but not in
+$A_c$ is assembled from the pairs' own blocks and the masses, without products with $A$: a
+pair inside one group adds nothing, a pair across two groups adds its block to both groups'
+diagonal and subtracts it between them. A grid family's blocks (`AbstractHessian.grid_blocks`)
+are summed over the aggregates by reshaping the grid into blocks: which two groups a pair
+joins depends only on its first node's place in its block, so each block's sums are one
+contraction. Other pairs' blocks (`AbstractHessian.pair_blocks`) are added by scatter. Parts
+of the linearisation that are not pair blocks (a collider's penalty, drag) are in $A$ but not in
 $A_c$: the preconditioner is then less exact, never wrong (conjugate gradients converge to the
 same solution with any symmetric positive definite preconditioner).
 
@@ -35,35 +38,126 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._grid import grid_region
+
 # About this many aggregates: the coarse matrix is then at most (G d)^2 = 192^2 floats in 3-d,
 # factorised in well under a millisecond, while each aggregate still spans many particles.
 COARSE_GROUPS = 64
 
 
-def aggregates(shape: tuple[int, ...]) -> tuple[np.ndarray, int]:
-    """Each node of a C-ordered grid of `shape` assigned to its block of the grid: blocks of
-    `ceil(n_k / g)` nodes along axis `k`, with `g = round(COARSE_GROUPS^(1/len(shape)))` blocks
-    along each axis (fewer on a short axis). Returns the group of each node `(prod(shape),)` and
-    the number of groups."""
-    per_axis = max(1, round(COARSE_GROUPS ** (1.0 / len(shape))))
-    sizes = [max(1, math.ceil(n / per_axis)) for n in shape]
-    counts = [math.ceil(n / s) for n, s in zip(shape, sizes)]
-    coords = np.meshgrid(*[np.arange(n) // s for n, s in zip(shape, sizes)], indexing="ij")
-    return np.ravel_multi_index(coords, counts).ravel(), int(np.prod(counts))
+class Aggregation:
+    """The blocks of a C-ordered grid of `shape`: `ceil(n_k / g)` nodes along axis `k`, with
+    `g = round(COARSE_GROUPS^(1/len(shape)))` blocks along each axis (fewer on a short axis).
+    The grid, padded to whole blocks, is viewed as `(c_0, s_0, c_1, s_1, ...)` (block, place in
+    the block, along each axis), so sums over blocks (`restrict`) and spreading back
+    (`prolong`) are reshapes."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        per_axis = max(1, round(COARSE_GROUPS ** (1.0 / len(shape))))
+        self.shape = tuple(shape)
+        self.sizes = tuple(max(1, math.ceil(n / per_axis)) for n in shape)
+        self.counts = tuple(math.ceil(n / s) for n, s in zip(shape, self.sizes))
+        self.n_groups = int(np.prod(self.counts))
+
+    def groups(self) -> np.ndarray:
+        """Each node's block `(prod(shape),)`, numbered in C order over the blocks."""
+        coords = np.meshgrid(*[np.arange(n) // s for n, s in zip(self.shape, self.sizes)], indexing="ij")
+        return np.ravel_multi_index(coords, self.counts).ravel()
+
+    def blocked(self, a: Array, region=None) -> Array:
+        """`a` `(*region_shape, ...)` on the nodes `region` (slices; default the whole grid),
+        zero elsewhere, as `(c_0, s_0, c_1, s_1, ..., ...)`."""
+        region = region or tuple(slice(0, n) for n in self.shape)
+        rest = a.ndim - len(self.shape)
+        pad = [(r.start, c * s - r.stop) for r, s, c in zip(region, self.sizes, self.counts)] + [(0, 0)] * rest
+        return jnp.pad(a, pad).reshape(sum(((c, s) for c, s in zip(self.counts, self.sizes)), ()) + a.shape[len(self.shape):])
+
+    def restrict(self, a: Array) -> Array:
+        """`a` `(prod(shape), ...)` summed over each block: `(G, ...)`."""
+        D = len(self.shape)
+        g = self.blocked(a.reshape(*self.shape, *a.shape[1:]))
+        return g.sum(axis=tuple(1 + 2 * k for k in range(D))).reshape(self.n_groups, *a.shape[1:])
+
+    def prolong(self, z: Array) -> Array:
+        """Each block's value `z` `(G, ...)` at every one of its nodes: `(prod(shape), ...)`."""
+        rest = z.shape[1:]
+        D = len(self.shape)
+        g = z.reshape(*self.counts, *rest)
+        g = jnp.broadcast_to(g.reshape(sum(((c, 1) for c in self.counts), ()) + rest),
+                             sum(((c, s) for c, s in zip(self.counts, self.sizes)), ()) + rest)
+        g = g.reshape(*(c * s for c, s in zip(self.counts, self.sizes)), *rest)[tuple(slice(0, n) for n in self.shape)]
+        return g.reshape(int(np.prod(self.shape)), *rest) if D else g
+
+    def shifts(self, offset: tuple[int, ...]):
+        """For the pairs `(q, q + offset)` of the grid: each block shift `δ` (`block(q + offset) =
+        block(q) + δ`) with the places in the block `(slice per axis)` of the nodes `q` whose
+        pairs make it. The shift depends only on a node's place, `δ_k = (r_k + o_k) // s_k`."""
+        per_axis = []
+        for o, s in zip(offset, self.sizes):
+            delta = (np.arange(s) + o) // s
+            per_axis.append([(int(v), slice(int(np.argmax(delta == v)), int(s - np.argmax(delta[::-1] == v))))
+                             for v in np.unique(delta)])
+        combos = [((), ())]
+        for runs in per_axis:
+            combos = [(d + (v,), sl + (r,)) for d, sl in combos for v, r in runs]
+        return combos
 
 
-def coarse_matrix(blocks, groups: Array, n_groups: int, mass: Float[Array, "N"],
-                  mask: Float[Array, "N"]) -> Float[Array, "Gd Gd"]:
-    r"""$P^\top S A S P$ for the particles' `groups` `(N,)`, with $S$ the free particles'
-    `mask` and $A = M + \sum$ the pair `blocks` (`AbstractHessian.pair_blocks` triples); the
-    identity on groups without a free particle (so that it is positive definite)."""
-    d = blocks[0][2].shape[-1]
-    G = n_groups
-    out = jnp.zeros((G, G, d, d), mass.dtype)
-    free_mass = jax.ops.segment_sum(mass * mask, groups, G)
-    diag = jnp.where(free_mass > 0, free_mass, 1.0)
-    out = out.at[jnp.arange(G), jnp.arange(G)].add(diag[:, None, None] * jnp.eye(d, dtype=mass.dtype))
-    for i, j, B in blocks:
+def coarse_matrix(lin, alpha, beta, agg: Aggregation, mass: Float[Array, "N"], mask: Float[Array, "N"],
+                  d: int) -> Float[Array, "Gd Gd"]:
+    r"""$P^\top S A S P$ for the blocks `agg`, with $S$ the free particles' `mask` and
+    $A = M + \alpha D + \beta K$ as far as the linearisation `lin` has pair blocks: its grid
+    families on `agg`'s grid (`AbstractHessian.grid_blocks`) and its other pairs
+    (`AbstractHessian.pair_blocks`); the identity on blocks without a free particle (so that
+    it is positive definite). No derivative flows through it."""
+    G, D = agg.n_groups, len(agg.shape)
+    dtype = mass.dtype
+    free_mass = agg.restrict(mass * mask)
+    diagonal = jnp.where(free_mass > 0, free_mass, 1.0)[:, None, None] * jnp.eye(d, dtype=dtype)
+    grid_mask = mask.reshape(agg.shape)
+    # A pair (q, q + o) of weights m_q, m_{q+o} (the free mask) adds B m_q at (g, g), B m_{q+o}
+    # at (g', g') and -B m_q m_{q+o} at (g, g') and (g', g), for g = block(q), g' = g + δ. For
+    # each shift δ the three sums over a block's pairs, (G, 3, d, d), are one contraction of
+    # the blocked grid with the weights and which shift each place in a block makes.
+    letters, places = "abcdefgh"[:D], "ijklmnop"[:D]
+    grid = "".join(c + r for c, r in zip(letters, places))
+    contraction = f"{grid}w,{grid}xy->{letters}wxy"
+    sums = {}
+    for shape, offset, B in lin.grid_blocks(alpha, beta):
+        if tuple(shape) != agg.shape:
+            continue
+        a, b = grid_region(shape, offset)
+        ma, mb = grid_mask[a], grid_mask[b]
+        weights = agg.blocked(jnp.stack([ma, mb, ma * mb], axis=-1), a)
+        shifts = agg.shifts(offset)
+        one_hot = np.zeros(sum(((1, s) for s in agg.sizes), ()) + (len(shifts),), dtype)
+        for k, (_, where) in enumerate(shifts):
+            one_hot[tuple(x for r in where for x in (slice(None), r)) + (k,)] = 1
+        weights = (weights[..., None, :] * one_hot[..., None]).reshape(*weights.shape[:-1], -1)
+        S = jnp.einsum(contraction, weights, agg.blocked(jax.lax.stop_gradient(B), a))
+        S = S.reshape(G, len(shifts), 3, d, d)
+        for k, (delta, _) in enumerate(shifts):
+            sums[delta] = sums[delta] + S[:, k] if delta in sums else S[:, k]
+    rows, cols, values = [], [], []
+    blocks = np.stack(np.meshgrid(*[np.arange(c) for c in agg.counts], indexing="ij"), -1).reshape(-1, D)
+    for delta, S in sums.items():
+        target = blocks + np.asarray(delta)
+        valid = np.all((target >= 0) & (target < np.asarray(agg.counts)), axis=1)
+        gi, gj = np.flatnonzero(valid), np.ravel_multi_index(target[valid].T, agg.counts)
+        diagonal = diagonal + S[:, 0]
+        if not any(delta):  # both ends in one block
+            diagonal = diagonal + S[:, 1] - 2 * S[:, 2]
+            continue
+        diagonal = diagonal.at[gj].add(S[gi, 1])
+        rows += [gi, gj]
+        cols += [gj, gi]
+        values += [-S[gi, 2], -S[gi, 2]]
+    out = jnp.zeros((G, G, d, d), dtype).at[np.arange(G), np.arange(G)].set(diagonal)
+    if rows:
+        out = out.at[np.concatenate(rows), np.concatenate(cols)].add(jnp.concatenate(values))
+    groups = jnp.asarray(agg.groups())
+    for i, j, B in lin.pair_blocks(alpha, beta):
+        B = jax.lax.stop_gradient(B)
         gi, gj, mi, mj = groups[i], groups[j], mask[i], mask[j]
         both = (mi * mj)[:, None, None]
         out = (out.at[gi, gi].add(B * mi[:, None, None]).at[gj, gj].add(B * mj[:, None, None])
@@ -71,7 +165,7 @@ def coarse_matrix(blocks, groups: Array, n_groups: int, mass: Float[Array, "N"],
     return jnp.transpose(out, (0, 2, 1, 3)).reshape(G * d, G * d)
 
 
-def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Array, "N"]):
+def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Array, "N"], d: int):
     r"""The coarse part $r \mapsto P A_c^{-1} P^\top r$ `(N, d) -> (N, d)` of the two-level
     preconditioner for the step matrix $M + \alpha D + \beta K$ of the linearisation `lin`, or
     `None` where no grid interaction lays out every particle. No derivative flows through it:
@@ -80,20 +174,16 @@ def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Arr
     shape = lin.grid_shape()
     if shape is None or int(np.prod(shape)) != mass.shape[0]:
         return None
-    groups, G = aggregates(shape)
-    groups = jnp.asarray(groups)
-    blocks = [(i, j, jax.lax.stop_gradient(B)) for i, j, B in lin.pair_blocks(alpha, beta)]
-    if not blocks:
-        return None
-    mass, mask = jax.lax.stop_gradient(mass), jax.lax.stop_gradient(mask)
-    L = jnp.linalg.cholesky(coarse_matrix(blocks, groups, G, mass, mask))
+    agg = Aggregation(shape)
+    alpha, beta, mass, mask = jax.lax.stop_gradient((alpha, beta, mass, mask))
+    A = coarse_matrix(lin, alpha, beta, agg, mass, mask, d)
+    L = jnp.linalg.cholesky(A)
     ok = jnp.all(jnp.isfinite(L))
     L = jnp.where(ok, L, jnp.eye(L.shape[0], dtype=L.dtype))
-    d = blocks[0][2].shape[-1]
 
     def apply(r):
-        rc = jax.ops.segment_sum(r * mask[:, None], groups, G).reshape(-1)
-        zc = jax.scipy.linalg.cho_solve((L, True), rc).reshape(G, d)
-        return jnp.where(ok, zc[groups] * mask[:, None], 0.0)
+        rc = agg.restrict(r * mask[:, None])
+        zc = jax.scipy.linalg.cho_solve((L, True), rc.reshape(-1)).reshape(rc.shape)
+        return jnp.where(ok, agg.prolong(zc) * mask[:, None], 0.0)
 
     return apply

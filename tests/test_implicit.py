@@ -13,7 +13,7 @@ from scipy.optimize import minimize
 
 import jaxparticles as jp
 from jaxparticles._hessian import psd_part
-from jaxparticles._preconditioner import aggregates, coarse_matrix
+from jaxparticles._preconditioner import Aggregation, coarse_matrix
 
 # Tolerances far below what the finite differences resolve.
 TIGHT = dict(rtol=1e-13, atol=1e-13, newton_rtol=1e-10, newton_atol=1e-11, max_cg_steps=2000)
@@ -242,18 +242,23 @@ def _grid_cloth(nx, ny, k, layout="grid"):
 
 def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64):
     # A 20 x 12 grid cloth (blocks of 2 rows x 3 columns, 2 x 2 at the last column: 42
-    # aggregates), pinned at two corners, at a
-    # disturbed state (springs stretched and compressed, moving): the coarse matrix assembled
-    # from the pairs' blocks equals P^T S A S P with A the step matrix formed column by column
-    # from its matrix-free product, S the free particles and P the aggregates' prolongation.
-    p, system = _grid_cloth(20, 12, 3e3)
+    # aggregates), pinned at two corners, with extra springs between random particles (on the
+    # pair path), at a disturbed state (springs stretched and compressed, moving): the coarse
+    # matrix, summed over the grid's blocks for the grid families and scattered for the other
+    # pairs, equals P^T S A S P with A the step matrix formed column by column from its
+    # matrix-free product, S the free particles and P the aggregates' prolongation. The
+    # reshapes that restrict to and prolong from the blocks are P^T and P.
+    p, cloth = _grid_cloth(20, 12, 3e3)
     rng = np.random.default_rng(3)
+    extra = jp.Springs(jnp.asarray(rng.choice(240, size=(30, 2), replace=False)), 500.0, 1.0, 0.3)
+    system = jp.System([*cloth.forces, extra])
     x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
     v = jnp.asarray(rng.normal(size=p.x.shape))
     h = 1 / 60
     N, d = x.shape
     mask = jnp.asarray(p.free, x.dtype)
-    groups, G = aggregates(system.forces[1].shape)
+    agg = Aggregation(cloth.forces[1].shape)
+    groups, G = agg.groups(), agg.n_groups
     assert G == 42 and np.bincount(groups).tolist() == ([6] * 6 + [4]) * 6
 
     @jax.jit
@@ -265,11 +270,14 @@ def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64)
             return ((p.m[:, None] * z + h * lin.damping_mv(z) + h * h * lin.stiffness_mv(z)) * mask[:, None]).ravel()
 
         A = jax.vmap(step_matrix)(jnp.eye(N * d)).T
-        return A, coarse_matrix(lin.pair_blocks(h, h * h), jnp.asarray(groups), G, p.m, mask)
+        return A, coarse_matrix(lin, h, h * h, agg, p.m, mask, d)
 
     A, coarse = map(np.asarray, both(x, v))
     P = np.kron(np.eye(G)[groups], np.eye(d))
     np.testing.assert_allclose(coarse, P.T @ A @ P, rtol=1e-12, atol=1e-12 * np.abs(A).max())
+    z = np.asarray(rng.normal(size=(G, d)))
+    np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12)
 
 
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):

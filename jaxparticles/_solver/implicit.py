@@ -16,7 +16,7 @@ $$\big(M + \theta h\, \tilde D + \theta^2 h^2\, \tilde K\big)\,\Delta v
 with $\tilde K \approx \partial^2 U/\partial x^2$ and $\tilde D \approx \partial^2 D/\partial v^2$
 the system's linearisation (`System.prepare(...).linearise`: Hessian-vector products of the
 declared energies, each pair's block projected to positive semi-definite). The matrix is then
-symmetric positive definite and is solved by conjugate gradients (`lineax.CG`) with a Jacobi
+symmetric positive definite and is solved by conjugate gradients (`jaxparticles._cg.ConjugateGradient`) with a Jacobi
 preconditioner, never formed; where a grid interaction lays out every particle (by default
 from `MIN_TWO_LEVEL` particles), the preconditioner is two-level, with a coarse correction on
 blocks of the grid (`jaxparticles._preconditioner`). Pinned particles get $\Delta v = 0$
@@ -43,6 +43,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .._cg import ConjugateGradient
 from .._preconditioner import coarse_correction
 from .base import AbstractPartitionedSolver, vector_field_of
 
@@ -129,13 +130,13 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         struct = jax.eval_shape(lambda: f0)
         operator = lx.FunctionLinearOperator(matrix, struct, tags=tags)
         use = self.two_level if self.two_level is not None else m.shape[0] >= MIN_TWO_LEVEL
-        coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0]) if use else None
+        coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0], f0.shape[1]) if use else None
         if coarse is None:
             preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal), tags)
         else:
             preconditioner = lx.FunctionLinearOperator(lambda r: boost * (r / diagonal + coarse(r)), struct, tags=tags)
         rtol, atol, _, _ = self._tolerances(f0.dtype)
-        cg = lx.CG(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
+        cg = ConjugateGradient(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
 
         def solve(rhs):
             # Scaled to a largest entry of 1, so that the tolerances are relative (a mean of

@@ -1,0 +1,153 @@
+r"""Preconditioned conjugate gradients for the implicit steps, as a lineax solver.
+
+The method is Hestenes & Stiefel's (*Methods of conjugate gradients for solving linear
+systems*, J. Res. NBS 49, 1952) with a symmetric positive definite preconditioner $P$:
+
+$$\alpha_k = \frac{r_k \cdot z_k}{p_k \cdot A p_k},\quad y_{k+1} = y_k + \alpha_k p_k,\quad
+r_{k+1} = r_k - \alpha_k A p_k,\quad z_{k+1} = P r_{k+1},\quad
+p_{k+1} = z_{k+1} + \frac{r_{k+1} \cdot z_{k+1}}{r_k \cdot z_k}\, p_k.$$
+
+The recurrence for $r$ drifts from the true residual $b - A y$ in rounding, so every
+`stabilise_every` steps the residual is recomputed from $y$ (one more product with $A$).
+`lineax.CG` does the same with a `lax.cond` in every iteration of its loop, and on XLA:CPU a
+conditional in a loop's body costs about as much as the vector work of the iteration around
+it. Here the iterations between two recomputations run in an inner loop of their own, and only
+the recomputation is conditional (once per `stabilise_every` steps).
+
+The stopping test is lineax's: the residual within `atol + rtol |b|` and the last update
+within `atol + rtol |y|`, both in `norm`, elementwise. A breakdown ($p \cdot A p$ not
+positive beyond rounding, so $A$ or $P$ is not positive definite) stops the iterations and is
+reported (`lineax.RESULTS.breakdown`), as is running out of steps
+(`lineax.RESULTS.max_steps_reached`).
+
+As a `lineax.AbstractLinearSolver` it is used through `lineax.linear_solve`, whose implicit
+rules differentiate the solution $A^{-1} b$ (the iterations are never differentiated).
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+from jaxtyping import PyTree
+
+
+def _dot(a, b):
+    return sum(jnp.vdot(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def _axpy(alpha, x, y):
+    """`alpha x + y` on pytrees."""
+    return jax.tree.map(lambda x, y: alpha * x + y, x, y)
+
+
+def _ratio_norm(norm, a, atol, rtol, ref):
+    """`norm(a / (atol + rtol |ref|))`, elementwise."""
+    return norm(jax.tree.map(lambda a, r: a / (atol + rtol * jnp.abs(r)), a, ref))
+
+
+class ConjugateGradient(lx.AbstractLinearSolver):
+    """Preconditioned conjugate gradients for symmetric positive (semi-)definite operators,
+    with the `preconditioner` option (a positive semi-definite `lineax.AbstractLinearOperator`;
+    default the identity). See `jaxparticles._cg`.
+
+    - `rtol`, `atol`: the stopping tolerances (see the module).
+    - `norm`: the norm of the stopping test, e.g. `optimistix.rms_norm`.
+    - `max_steps`: iterations before the solve fails.
+    - `stabilise_every`: steps between recomputations of the true residual, or `None`.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable[[PyTree], Any]
+    max_steps: int
+    stabilise_every: int | None = 10
+
+    def __check_init__(self):
+        if self.stabilise_every is not None and self.stabilise_every < 1:
+            raise ValueError(f"ConjugateGradient.stabilise_every: expected >= 1 or None, got {self.stabilise_every!r}")
+
+    def init(self, operator, options):
+        del options
+        if not eqx.tree_equal(operator.in_structure(), operator.out_structure()):
+            raise ValueError("ConjugateGradient: the operator must be square")
+        if not lx.is_positive_semidefinite(operator):
+            raise ValueError("ConjugateGradient: the operator must be tagged positive semi-definite")
+        return lx.linearise(operator)
+
+    def compute(self, state, vector, options):
+        operator = state
+        preconditioner = options.get("preconditioner", lx.IdentityLinearOperator(operator.in_structure()))
+        if not lx.is_positive_semidefinite(preconditioner):
+            raise ValueError("ConjugateGradient: the preconditioner must be tagged positive semi-definite")
+        leaves = jax.tree.leaves(vector)
+        size = sum(leaf.size for leaf in leaves)
+        dtype = jnp.result_type(*leaves)
+        # lineax's threshold for p·Ap against r·z: a multiple of n eps.
+        floor = 2 * 100 * float(np.finfo(dtype).eps) * size
+        rtol, atol, norm = self.rtol, self.atol, self.norm
+
+        def unconverged(s):
+            diff, y, r = s[:3]
+            return (_ratio_norm(norm, r, atol, rtol, vector) > 1) | (_ratio_norm(norm, diff, atol, rtol, y) > 1)
+
+        def running(s):
+            gamma, steps, broke = s[4:]
+            return (gamma > 0) & (steps < self.max_steps) & ~broke & unconverged(s)
+
+        def iterate(s, exact: bool):
+            _, y, r, p, gamma, steps, broke = s
+            Ap = operator.mv(p)
+            pAp = _dot(p, Ap)
+            ok = pAp > floor * jnp.abs(gamma)
+            alpha = jnp.where(ok, gamma / jnp.where(ok, pAp, 1.0), 0.0)
+            diff = jax.tree.map(lambda p: alpha * p, p)
+            y = _axpy(1.0, diff, y)
+            if exact:  # the true residual, against the recurrence's drift
+                r = _axpy(-1.0, operator.mv(y), vector)
+            else:
+                r = _axpy(-alpha, Ap, r)
+            z = preconditioner.mv(r)
+            gamma_next = _dot(z, r)
+            beta = gamma_next / jnp.where(gamma != 0, gamma, 1.0)
+            return diff, y, r, _axpy(beta, p, z), gamma_next, steps + 1, broke | ~ok
+
+        every = self.stabilise_every
+
+        def cheap_steps(s):  # up to the next step that recomputes the residual
+            if every is None:
+                return jax.lax.while_loop(running, lambda s: iterate(s, False), s)
+            return jax.lax.while_loop(lambda s: running(s) & ((s[5] + 1) % every != 0), lambda s: iterate(s, False), s)
+
+        def segment(s):
+            s = cheap_steps(s)
+            return jax.lax.cond(running(s), lambda s: iterate(s, True), lambda s: s, s)
+
+        y0 = jax.tree.map(jnp.zeros_like, vector)
+        z0 = preconditioner.mv(vector)
+        inf = jax.tree.map(lambda a: jnp.full_like(a, jnp.inf), vector)
+        s = (inf, y0, vector, z0, _dot(z0, vector), jnp.asarray(0), jnp.asarray(False))
+        s = jax.lax.while_loop(running, segment, s)
+        y, steps, broke = s[1], s[5], s[6]
+        out_of_steps = (steps >= self.max_steps) & unconverged(s)
+        result = lx.RESULTS.where(broke, lx.RESULTS.breakdown,
+                                  lx.RESULTS.where(out_of_steps, lx.RESULTS.max_steps_reached, lx.RESULTS.successful))
+        return y, result, {"num_steps": steps, "max_steps": self.max_steps}
+
+    def transpose(self, state, options):
+        transposed = {}
+        if "preconditioner" in options:
+            transposed["preconditioner"] = options["preconditioner"].transpose()
+        return state.transpose(), transposed
+
+    def conj(self, state, options):
+        conjugated = {}
+        if "preconditioner" in options:
+            conjugated["preconditioner"] = lx.conj(options["preconditioner"])
+        return lx.conj(state), conjugated
+
+    def assume_full_rank(self):
+        return True

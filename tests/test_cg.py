@@ -1,0 +1,87 @@
+"""The implicit steps' conjugate gradients (`jaxparticles._cg.ConjugateGradient`) against dense
+solves, closed-form derivatives and lineax's own conjugate gradients."""
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+import pytest
+
+from jaxparticles._cg import ConjugateGradient
+
+PSD = (lx.symmetric_tag, lx.positive_semidefinite_tag)
+
+
+def _spd(n, seed, condition=1e4):
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    A = (Q * np.geomspace(1.0, condition, n)) @ Q.T
+    return 0.5 * (A + A.T), rng.normal(size=n)
+
+
+def _jacobi(A):
+    return lx.TaggedLinearOperator(lx.DiagonalLinearOperator(1 / jnp.diag(A)), PSD)
+
+
+def test_solves_like_a_dense_solve_and_stops_where_lineax_cg_stops(x64):
+    # A 60 x 60 symmetric positive definite system of condition number 1e4, Jacobi-preconditioned:
+    # the solution equals numpy's to the tolerance's accuracy, and the iterations (with the true
+    # residual recomputed every 10 steps) stop at the same step as lineax.CG's, which uses the
+    # same stopping test and the same recomputation inside one loop.
+    A, b = map(jnp.asarray, _spd(60, 0))
+    operator = lx.MatrixLinearOperator(A, PSD)
+    options = {"preconditioner": _jacobi(A)}
+    tol = dict(rtol=1e-12, atol=1e-12, norm=optx.rms_norm, max_steps=1000)
+    ours = lx.linear_solve(operator, b, ConjugateGradient(**tol), options=options)
+    theirs = lx.linear_solve(operator, b, lx.CG(**tol), options=options)
+    np.testing.assert_allclose(ours.value, np.linalg.solve(A, b), rtol=1e-8, atol=1e-8 * np.abs(np.linalg.solve(A, b)).max())
+    assert ours.result == lx.RESULTS.successful
+    assert 10 < int(ours.stats["num_steps"]) == int(theirs.stats["num_steps"])
+    np.testing.assert_allclose(ours.value, theirs.value, rtol=1e-9, atol=1e-12)
+
+
+def test_derivatives_of_the_solution_are_the_implicit_ones_in_both_modes(x64):
+    # x(θ) = A(θ)⁻¹ b(θ) with A = A0 + θ A1, b = b0 + θ b1: dx/dθ = A⁻¹ (b1 - A1 x), by
+    # jax.grad (through the transposed solve) and jax.jvp (through the tangent solve), under vmap.
+    # (The preconditioner carries no derivative: it changes the iterations, not the solution.)
+    A0, b0 = _spd(30, 1)
+    A1, b1 = _spd(30, 2, condition=10.0)
+    A0, b0, A1, b1 = map(jnp.asarray, (A0, b0, A1, b1))
+    solver = ConjugateGradient(rtol=1e-11, atol=1e-11, norm=optx.rms_norm, max_steps=1000)
+    w = jnp.asarray(np.random.default_rng(3).normal(size=30))
+
+    def x_of(theta):
+        A = A0 + theta * A1
+        return lx.linear_solve(lx.MatrixLinearOperator(A, PSD), b0 + theta * b1, solver,
+                               options={"preconditioner": _jacobi(jax.lax.stop_gradient(A))}).value
+
+    thetas = jnp.array([0.0, 0.3, 1.0])
+    grads = jax.jit(jax.vmap(jax.grad(lambda t: jnp.dot(w, x_of(t)))))(thetas)
+    tangents = jax.jit(jax.vmap(lambda t: jax.jvp(x_of, (t,), (1.0,))[1]))(thetas)
+    for theta, g, tangent in zip(thetas, grads, tangents):
+        A = np.asarray(A0 + theta * A1)
+        x = np.linalg.solve(A, np.asarray(b0 + theta * b1))
+        dx = np.linalg.solve(A, np.asarray(b1) - np.asarray(A1) @ x)
+        np.testing.assert_allclose(tangent, dx, rtol=1e-7, atol=1e-9 * np.abs(dx).max())
+        np.testing.assert_allclose(g, np.dot(w, dx), rtol=1e-7)
+
+
+@pytest.mark.parametrize("case", ["indefinite", "out of steps"])
+def test_a_failed_solve_is_reported_never_returned_as_converged(case):
+    # An operator tagged positive semi-definite that is not (p·Ap < 0 on its first direction)
+    # breaks down; a well-posed system given too few steps runs out of them. Both come back
+    # as failures with finite values, never as a successful solve.
+    A, b = map(jnp.asarray, _spd(40, 4))
+    if case == "indefinite":
+        A = A - 2 * jnp.max(jnp.linalg.eigvalsh(A)) * jnp.eye(40)
+        options, max_steps, expected = {}, 100, lx.RESULTS.breakdown
+    else:
+        options, max_steps, expected = {"preconditioner": _jacobi(A)}, 3, lx.RESULTS.max_steps_reached
+    solver = ConjugateGradient(rtol=1e-6, atol=1e-6, norm=optx.rms_norm, max_steps=max_steps)
+    sol = jax.jit(lambda A, b: lx.linear_solve(lx.MatrixLinearOperator(A, PSD), b, solver, options=options,
+                                               throw=False))(A, b)
+    assert sol.result == expected
+    assert bool(jnp.all(jnp.isfinite(sol.value)))
+    with pytest.raises(Exception, match="breakdown|maximum number of solver steps"):
+        jax.block_until_ready(lx.linear_solve(lx.MatrixLinearOperator(A, PSD), b, solver, options=options))
