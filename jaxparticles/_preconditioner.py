@@ -81,12 +81,10 @@ class Aggregation:
     def prolong(self, z: Array) -> Array:
         """Each block's value `z` `(G, ...)` at every one of its nodes: `(prod(shape), ...)`."""
         rest = z.shape[1:]
-        D = len(self.shape)
-        g = z.reshape(*self.counts, *rest)
-        g = jnp.broadcast_to(g.reshape(sum(((c, 1) for c in self.counts), ()) + rest),
+        g = jnp.broadcast_to(z.reshape(sum(((c, 1) for c in self.counts), ()) + rest),
                              sum(((c, s) for c, s in zip(self.counts, self.sizes)), ()) + rest)
         g = g.reshape(*(c * s for c, s in zip(self.counts, self.sizes)), *rest)[tuple(slice(0, n) for n in self.shape)]
-        return g.reshape(int(np.prod(self.shape)), *rest) if D else g
+        return g.reshape(int(np.prod(self.shape)), *rest)
 
     def shifts(self, offset: tuple[int, ...]):
         """For the pairs `(q, q + offset)` of the grid: each block shift `δ` (`block(q + offset) =
@@ -130,7 +128,7 @@ def coarse_matrix(lin, alpha, beta, agg: Aggregation, mass: Float[Array, "N"], m
         ma, mb = grid_mask[a], grid_mask[b]
         weights = agg.blocked(jnp.stack([ma, mb, ma * mb], axis=-1), a)
         shifts = agg.shifts(offset)
-        one_hot = np.zeros(sum(((1, s) for s in agg.sizes), ()) + (len(shifts),), dtype)
+        one_hot = np.zeros(sum(((1, size) for size in agg.sizes), ()) + (len(shifts),), dtype)
         for k, (_, where) in enumerate(shifts):
             one_hot[tuple(x for r in where for x in (slice(None), r)) + (k,)] = 1
         weights = (weights[..., None, :] * one_hot[..., None]).reshape(*weights.shape[:-1], -1)

@@ -240,37 +240,23 @@ def _grid_cloth(nx, ny, k, layout="grid"):
     return jp.scenes.cloth(nx, ny, mass=0.5, stiffness=k, damping=2.0, bend=True, layout=layout)
 
 
-def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64):
-    # A 20 x 12 grid cloth (blocks of 2 rows x 3 columns, 2 x 2 at the last column: 42
-    # aggregates), pinned at two corners, with extra springs between random particles (on the
-    # pair path), at a disturbed state (springs stretched and compressed, moving): the coarse
-    # matrix, summed over the grid's blocks for the grid families and scattered for the other
-    # pairs, equals P^T S A S P with A the step matrix formed column by column from its
-    # matrix-free product, S the free particles and P the aggregates' prolongation. The
-    # reshapes that restrict to and prolong from the blocks are P^T and P.
-    p, cloth = _grid_cloth(20, 12, 3e3)
-    rng = np.random.default_rng(3)
-    extra = jp.Springs(jnp.asarray(rng.choice(240, size=(30, 2), replace=False)), 500.0, 1.0, 0.3)
-    system = jp.System([*cloth.forces, extra])
-    x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
-    v = jnp.asarray(rng.normal(size=p.x.shape))
+def _galerkin_check(system, m, mask, x, v, agg, rng):
+    """The coarse matrix of `system`'s step matrix at (x, v) against P^T S A S P, with A formed
+    column by column from its matrix-free product; restrict and prolong against P^T and P."""
     h = 1 / 60
     N, d = x.shape
-    mask = jnp.asarray(p.free, x.dtype)
-    agg = Aggregation(cloth.forces[1].shape)
     groups, G = agg.groups(), agg.n_groups
-    assert G == 42 and np.bincount(groups).tolist() == ([6] * 6 + [4]) * 6
 
     @jax.jit
     def both(x, v):
-        lin = system.prepare(jp.ImplicitEuler()).linearise(x, v, p.m, 0.0)
+        lin = system.prepare(jp.ImplicitEuler()).linearise(x, v, m, 0.0)
 
         def step_matrix(z):
             z = z.reshape(N, d) * mask[:, None]
-            return ((p.m[:, None] * z + h * lin.damping_mv(z) + h * h * lin.stiffness_mv(z)) * mask[:, None]).ravel()
+            return ((m[:, None] * z + h * lin.damping_mv(z) + h * h * lin.stiffness_mv(z)) * mask[:, None]).ravel()
 
         A = jax.vmap(step_matrix)(jnp.eye(N * d)).T
-        return A, coarse_matrix(lin, h, h * h, agg, p.m, mask, d)
+        return A, coarse_matrix(lin, h, h * h, agg, m, mask, d)
 
     A, coarse = map(np.asarray, both(x, v))
     P = np.kron(np.eye(G)[groups], np.eye(d))
@@ -278,6 +264,39 @@ def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64)
     z = np.asarray(rng.normal(size=(G, d)))
     np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15)
     np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12)
+
+
+def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64):
+    # A 20 x 12 grid cloth (blocks of 2 rows x 3 columns, 2 x 2 at the last column: 42
+    # aggregates), pinned at two corners, with extra springs between random particles (on the
+    # pair path), at a disturbed state (springs stretched and compressed, moving): the coarse
+    # matrix, summed over the grid's blocks for the grid families (bend springs two nodes long,
+    # as long as a block) and scattered for the other pairs, equals P^T S A S P, S the free
+    # particles and P the aggregates' prolongation.
+    p, cloth = _grid_cloth(20, 12, 3e3)
+    rng = np.random.default_rng(3)
+    extra = jp.Springs(jnp.asarray(rng.choice(240, size=(30, 2), replace=False)), 500.0, 1.0, 0.3)
+    system = jp.System([*cloth.forces, extra])
+    x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
+    v = jnp.asarray(rng.normal(size=p.x.shape))
+    agg = Aggregation(cloth.forces[1].shape)
+    assert agg.n_groups == 42 and np.bincount(agg.groups()).tolist() == ([6] * 6 + [4]) * 6
+    _galerkin_check(system, p.m, jnp.asarray(p.free, x.dtype), x, v, agg, rng)
+
+
+def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64):
+    # A 9 x 7 x 6 soft-body lattice on the grid path (13 families: edges, face and body
+    # diagonals, in all sign combinations), in blocks of 2 x 2 x 3 (3 x 4 x 3 = 36 aggregates,
+    # uneven at the ends), with 20 random particles pinned, at a disturbed state.
+    p, system = jp.scenes.lattice(9, 7, 6, stiffness=3e3, damping=2.0, layout="grid")
+    rng = np.random.default_rng(5)
+    x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
+    v = jnp.asarray(rng.normal(size=p.x.shape))
+    mask = np.ones(len(x))
+    mask[rng.choice(len(x), size=20, replace=False)] = 0.0
+    agg = Aggregation(system.forces[1].shape)
+    assert agg.counts == (3, 4, 3) and len(system.forces[1].offsets) == 13
+    _galerkin_check(system, p.m, jnp.asarray(mask), x, v, agg, rng)
 
 
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):
