@@ -16,8 +16,9 @@ the recomputation is conditional (once per `stabilise_every` steps).
 
 The stopping test is lineax's: the residual within `atol + rtol |b|` and the last update
 within `atol + rtol |y|`, both in `norm`, elementwise. A breakdown ($p \cdot A p$ not
-positive beyond rounding, so $A$ or $P$ is not positive definite) stops the iterations and is
-reported (`lineax.RESULTS.breakdown`), as is running out of steps
+positive beyond rounding, so $A$ or $P$ is not positive definite, or $r \cdot P r = 0$ at a
+residual that is not small) stops the iterations and is reported (`lineax.RESULTS.breakdown`),
+as is running out of steps
 (`lineax.RESULTS.max_steps_reached`).
 
 As a `lineax.AbstractLinearSolver` it is used through `lineax.linear_solve`, whose implicit
@@ -90,9 +91,12 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         floor = 2 * 100 * float(np.finfo(dtype).eps) * size
         rtol, atol, norm = self.rtol, self.atol, self.norm
 
+        def residual_large(s):
+            return _ratio_norm(norm, s[2], atol, rtol, vector) > 1
+
         def unconverged(s):
-            diff, y, r = s[:3]
-            return (_ratio_norm(norm, r, atol, rtol, vector) > 1) | (_ratio_norm(norm, diff, atol, rtol, y) > 1)
+            diff, y = s[:2]
+            return residual_large(s) | (_ratio_norm(norm, diff, atol, rtol, y) > 1)
 
         def running(s):
             gamma, steps, broke = s[4:]
@@ -132,7 +136,11 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         s = (inf, y0, vector, z0, _dot(z0, vector), jnp.asarray(0), jnp.asarray(False))
         s = jax.lax.while_loop(running, segment, s)
         y, steps, broke = s[1], s[5], s[6]
+        # The loop stops converged, out of steps, broken down, or with r·Pr = 0: at a zero
+        # residual (a zero right-hand side) that is convergence; elsewhere the preconditioner
+        # is singular on the residual, a breakdown too.
         out_of_steps = (steps >= self.max_steps) & unconverged(s)
+        broke = broke | (~out_of_steps & residual_large(s))
         result = lx.RESULTS.where(broke, lx.RESULTS.breakdown,
                                   lx.RESULTS.where(out_of_steps, lx.RESULTS.max_steps_reached, lx.RESULTS.successful))
         return y, result, {"num_steps": steps, "max_steps": self.max_steps}

@@ -67,15 +67,28 @@ def test_derivatives_of_the_solution_are_the_implicit_ones_in_both_modes(x64):
         np.testing.assert_allclose(g, np.dot(w, dx), rtol=1e-7)
 
 
-@pytest.mark.parametrize("case", ["indefinite", "out of steps"])
+def test_a_zero_right_hand_side_gives_zero_at_once():
+    A, _ = map(jnp.asarray, _spd(10, 5))
+    solver = ConjugateGradient(rtol=1e-6, atol=1e-6, norm=optx.rms_norm, max_steps=5)
+    sol = lx.linear_solve(lx.MatrixLinearOperator(A, PSD), jnp.zeros(10), solver, options={"preconditioner": _jacobi(A)})
+    assert sol.result == lx.RESULTS.successful and int(sol.stats["num_steps"]) == 0
+    assert bool(jnp.all(sol.value == 0))
+
+
+@pytest.mark.parametrize("case", ["indefinite", "out of steps", "singular preconditioner"])
 def test_a_failed_solve_is_reported_never_returned_as_converged(case):
     # An operator tagged positive semi-definite that is not (p·Ap < 0 on its first direction)
-    # breaks down; a well-posed system given too few steps runs out of them. Both come back
-    # as failures with finite values, never as a successful solve.
+    # breaks down, as does a preconditioner that is zero on the residual; a well-posed system
+    # given too few steps runs out of them. All come back as failures with finite values,
+    # never as a successful solve.
     A, b = map(jnp.asarray, _spd(40, 4))
     if case == "indefinite":
         A = A - 2 * jnp.max(jnp.linalg.eigvalsh(A)) * jnp.eye(40)
         options, max_steps, expected = {}, 100, lx.RESULTS.breakdown
+    elif case == "singular preconditioner":  # zero on half the residual: r·Pr = 0 with r != 0
+        b = b.at[:20].set(0.0)
+        zero_half = lx.TaggedLinearOperator(lx.DiagonalLinearOperator((jnp.arange(40) < 20).astype(A.dtype)), PSD)
+        options, max_steps, expected = {"preconditioner": zero_half}, 100, lx.RESULTS.breakdown
     else:
         options, max_steps, expected = {"preconditioner": _jacobi(A)}, 3, lx.RESULTS.max_steps_reached
     solver = ConjugateGradient(rtol=1e-6, atol=1e-6, norm=optx.rms_norm, max_steps=max_steps)
