@@ -45,9 +45,13 @@ def _axpy(alpha, x, y):
     return jax.tree.map(lambda x, y: alpha * x + y, x, y)
 
 
-def _ratio_norm(norm, a, atol, rtol, ref):
-    """`norm(a / (atol + rtol |ref|))`, elementwise."""
-    return norm(jax.tree.map(lambda a, r: a / (atol + rtol * jnp.abs(r)), a, ref))
+def _scale(atol, rtol, ref):
+    """`atol + rtol |ref|`, elementwise: the stopping test's unit."""
+    return jax.tree.map(lambda r: atol + rtol * jnp.abs(r), ref)
+
+
+def _scaled_norm(norm, a, scale):
+    return norm(jax.tree.map(lambda a, s: a / s, a, scale))
 
 
 class ConjugateGradient(lx.AbstractLinearSolver):
@@ -91,12 +95,14 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         floor = 2 * 100 * float(np.finfo(dtype).eps) * size
         rtol, atol, norm = self.rtol, self.atol, self.norm
 
+        b_scale = _scale(atol, rtol, vector)  # once, not in every iteration
+
         def residual_large(s):
-            return _ratio_norm(norm, s[2], atol, rtol, vector) > 1
+            return _scaled_norm(norm, s[2], b_scale) > 1
 
         def unconverged(s):
             diff, y = s[:2]
-            return residual_large(s) | (_ratio_norm(norm, diff, atol, rtol, y) > 1)
+            return residual_large(s) | (_scaled_norm(norm, diff, _scale(atol, rtol, y)) > 1)
 
         def running(s):
             gamma, steps, broke = s[4:]

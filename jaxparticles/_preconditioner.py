@@ -146,10 +146,9 @@ def coarse_matrix(lin, alpha, beta, agg: Aggregation, mass: Float[Array, "N"], m
         if not any(delta):  # both ends in one block
             diagonal = diagonal + S[:, 1] - 2 * S[:, 2]
             continue
-        diagonal = diagonal.at[gj].add(S[gi, 1])
-        rows += [gi, gj]
-        cols += [gj, gi]
-        values += [-S[gi, 2], -S[gi, 2]]
+        rows += [gj, gi, gj]
+        cols += [gj, gj, gi]
+        values += [S[gi, 1], -S[gi, 2], -S[gi, 2]]
     out = jnp.zeros((G, G, d, d), dtype).at[np.arange(G), np.arange(G)].set(diagonal)
     if rows:
         out = out.at[np.concatenate(rows), np.concatenate(cols)].add(jnp.concatenate(values))

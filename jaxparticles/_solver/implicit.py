@@ -118,7 +118,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
         # The Jacobi preconditioner 1/diagonal, scaled by max(diagonal) / (a lower bound of the
         # matrix's eigenvalues: the smallest free mass, or 1 on pinned rows). Conjugate gradients
-        # are invariant to a constant factor of the preconditioner; lineax's breakdown test is
+        # are invariant to a constant factor of the preconditioner; their breakdown test is
         # not (it compares p·Ap with r·Pr against 100 n eps, which a well-posed but stiff
         # system's smooth modes fall below).
         # On a grid cloth (by default from MIN_TWO_LEVEL particles) the coarse correction of the
