@@ -167,6 +167,55 @@ def _columns(total, l):
     return 0.5 * (B + jnp.swapaxes(B, -1, -2))
 
 
+# -- the blocks of pair and grid interactions, with their reverse rules ------------------------
+#
+# The blocks are functions of each pair's own separation and relative velocity. `jax.vjp` of
+# the blocks of `x` would transpose the gather or the grid's slicing that forms those (a row
+# scatter, a sum of pads: slow on XLA:CPU); the reverse rules pull back through the per-pair
+# blocks alone and add the cotangents into the particles as the forces' rules do
+# (`jaxparticles._kernels`). They have no forward mode: `System.prepare` asks for them only
+# where the solve's adjoint is reverse-only and its solver never differentiates the forces.
+
+
+def _pair_block_sets(g, l, l_dot, t):
+    """`(stiffness, damping)` blocks of the pair interaction `g` at its separations `l` and
+    relative velocities `l_dot` `(S, d)`; `damping` `None` where `g` has no dissipation."""
+    stiff = stiffness_blocks(lambda l: jnp.sum(g.pair_energy(l, t)), l, g.radial)
+    damp = None
+    if g.velocity_dependent:
+        damp = damping_blocks(lambda l_dot: jnp.sum(g.pair_dissipation(l, l_dot, t)), l, l_dot, g.radial)
+    return stiff, damp
+
+
+def _pair_blocks_plain(g, x, v, t):
+    return _pair_block_sets(g, g.separations(x), g.separations(v), t)
+
+
+def _grid_block_sets(g, ls, l_dots, t):
+    """`(stiffness, damping)` blocks of the grid interaction `g`, one per offset family, in the
+    layout `(*region, d)`, from its separations `ls`, `l_dots` (`(d, *region)` per family);
+    `damping` `None` where `g` has no dissipation."""
+    last = lambda a: jnp.moveaxis(a, 0, -1)
+    first = lambda a: jnp.moveaxis(a, -1, 0)
+    stiff, damp = [], []
+    for k, (l, l_dot) in enumerate(zip(ls, l_dots)):
+        stiff.append(stiffness_blocks(lambda lc, k=k: jnp.sum(g.pair_energy(k, first(lc), t)), last(l), g.radial))
+        if g.velocity_dependent:
+            damp.append(damping_blocks(lambda ldc, k=k, l=l: jnp.sum(g.pair_dissipation(k, l, first(ldc), t)),
+                                       last(l), last(l_dot), g.radial))
+    return tuple(stiff), tuple(damp) if g.velocity_dependent else None
+
+
+def _grid_blocks_plain(g, x, v, t):
+    return _grid_block_sets(g, g.separations(g.to_grid(x)), g.separations(g.to_grid(v)), t)
+
+
+_pair_blocks_reverse = _kernels.with_reverse_rule(
+    _pair_blocks_plain, lambda *a: _kernels.pair_local_vjp(_pair_block_sets, *a))
+_grid_blocks_reverse = _kernels.with_reverse_rule(
+    _grid_blocks_plain, lambda *a: _kernels.grid_local_vjp(_grid_block_sets, *a))
+
+
 # -- one force's part of the linearisation ------------------------------------------------------
 
 
@@ -225,12 +274,10 @@ class PairHessian(AbstractHessian):
     n: int = eqx.field(static=True)
 
     @classmethod
-    def build(cls, g, x, v, t):
-        l, l_dot = g.separations(x), g.separations(v)
-        stiff = stiffness_blocks(lambda l: jnp.sum(g.pair_energy(l, t)), l, g.radial)
-        damp = None
-        if g.velocity_dependent:
-            damp = damping_blocks(lambda l_dot: jnp.sum(g.pair_dissipation(l, l_dot, t)), l, l_dot, g.radial)
+    def build(cls, g, x, v, t, *, reverse_mode: bool = False):
+        """The blocks of `g` at positions `x`, velocities `v` `(N, d)`, time `t`; with
+        `reverse_mode`, with the reverse rule of `_pair_blocks_reverse` (no forward mode)."""
+        stiff, damp = (_pair_blocks_reverse if reverse_mode else _pair_blocks_plain)(g, x, v, t)
         return cls(g, stiff, damp, x.shape[0])
 
     def _apply(self, blocks, p):
@@ -270,18 +317,11 @@ class GridHessian(AbstractHessian):
     d: int = eqx.field(static=True)
 
     @classmethod
-    def build(cls, g, x, v, t):
-        ls = g.separations(g.to_grid(x))
-        l_dots = g.separations(g.to_grid(v))
-        last = lambda a: jnp.moveaxis(a, 0, -1)
-        first = lambda a: jnp.moveaxis(a, -1, 0)
-        stiff, damp = [], []
-        for k, (l, l_dot) in enumerate(zip(ls, l_dots)):
-            stiff.append(stiffness_blocks(lambda lc, k=k: jnp.sum(g.pair_energy(k, first(lc), t)), last(l), g.radial))
-            if g.velocity_dependent:
-                damp.append(damping_blocks(lambda ldc, k=k, l=l: jnp.sum(g.pair_dissipation(k, l, first(ldc), t)),
-                                           last(l), last(l_dot), g.radial))
-        return cls(g, tuple(stiff), tuple(damp) if g.velocity_dependent else None, *x.shape)
+    def build(cls, g, x, v, t, *, reverse_mode: bool = False):
+        """The blocks of `g` at positions `x`, velocities `v` `(N, d)`, time `t`; with
+        `reverse_mode`, with the reverse rule of `_grid_blocks_reverse` (no forward mode)."""
+        stiff, damp = (_grid_blocks_reverse if reverse_mode else _grid_blocks_plain)(g, x, v, t)
+        return cls(g, stiff, damp, *x.shape)
 
     def _apply(self, blocks, p):
         P = self.g.to_grid(p)

@@ -94,7 +94,7 @@ def _pair_force_plain(g, x, v, t):
     return add_to_particles(g, _pair_terms(g, _differences(g, x), _differences(g, v), t), x.shape[0])
 
 
-def _with_reverse_rule(plain, pullback):
+def with_reverse_rule(plain, pullback):
     """`plain(g, x, v, t)` as a `jax.custom_vjp` whose reverse pass is
     `pullback(arrays, static, x, v, t, c)` → cotangents of `(arrays, x, v, t)`, where `arrays`,
     `static` partition the force `g` (its arrays are differentiated, integer ones get float0)."""
@@ -129,6 +129,23 @@ def _computed_once(a):
     return a / (1.0 + 0.0 * a)
 
 
+def pair_local_vjp(local, arrays, static, x, v, t, c_local):
+    """The reverse pass of `local(g, l, l_dot, t)`, a function of the pair interaction
+    `g = eqx.combine(arrays, static)` and of its separations `l = x_i - x_j`, `l_dot` `(S, d)`
+    (`g.separations`), for the cotangent `c_local` of its output: the cotangents of
+    `(arrays, x, v, t)`. Pulled back through `local` with `jax.vjp`, then added into the
+    particles like a force (`add_to_particles`), not by the transpose of the gather (a row
+    scatter, several times slower on XLA:CPU)."""
+    g = eqx.combine(arrays, static)
+    of_arrays = lambda arrays, l, l_dot, t: local(eqx.combine(arrays, static), l, l_dot, t)
+    _, pullback = jax.vjp(of_arrays, arrays, g.separations(x), g.separations(v), t)
+    c_arrays, c_l, c_l_dot, c_t = pullback(c_local)
+    n, d = x.shape
+    both = jnp.concatenate([c_l, c_l_dot], axis=1)
+    both = -add_to_particles(g, both.T if by_component(g) else both, n)
+    return c_arrays, both[:, :d], both[:, d:], c_t
+
+
 def _pair_pullback(arrays, static, x, v, t, c):
     g = eqx.combine(arrays, static)
     local = lambda arrays, l, l_dot, t: _pair_terms(eqx.combine(arrays, static), l, l_dot, t)
@@ -143,7 +160,7 @@ def _pair_pullback(arrays, static, x, v, t, c):
     return c_arrays, both[:, :d], both[:, d:], c_t
 
 
-_pair_force_reverse = _with_reverse_rule(_pair_force_plain, _pair_pullback)
+_pair_force_reverse = with_reverse_rule(_pair_force_plain, _pair_pullback)
 
 
 def pair_force(g, x, v, t, *, reverse_mode: bool = False):
@@ -221,26 +238,39 @@ def _grid_force_plain(g, x, v, t):
     return jnp.moveaxis(F, 1, -1).reshape(x.shape)
 
 
-def _grid_pullback(arrays, static, x, v, t, c):
+def grid_local_vjp(local, arrays, static, x, v, t, c_local):
+    """The reverse pass of `local(g, ls, l_dots, t)`, a function of the grid interaction
+    `g = eqx.combine(arrays, static)` and of its separations `ls`, `l_dots` (`(d, *region)`
+    per family, `grid_separations`) of `x`, `v` `(N, d)`, for the cotangent `c_local` of its
+    output: the cotangents of `(arrays, x, v, t)`. Pulled back through `local` with `jax.vjp`,
+    then added into the particles by shifted slices (`grid_scatter`), not by the transpose of
+    the slicing (a sum of pads, which XLA:CPU fuses into one slow loop)."""
     # Components first, `(d, *shape)`: on XLA:CPU faster here than the `_to_nodes` layout.
     g = eqx.combine(arrays, static)
-    X, V, C = (to_grid(g.shape, a) for a in (x, v, c))
+    X, V = to_grid(g.shape, x), to_grid(g.shape, v)
     separations = lambda A: grid_separations(g.shape, g.offsets, A)
-
-    def local(arrays, ls, l_dots, t):
-        g = eqx.combine(arrays, static)
-        return [pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(zip(ls, l_dots))]
-
-    _, pullback = jax.vjp(local, arrays, separations(X), separations(V), t)
-    # The force adds -a at q and +a at q + o, so each pair's cotangent is C[q + o] - C[q].
-    c_arrays, c_l, c_l_dot, c_t = pullback([-s for s in separations(C)])
-    # l = X[q] - X[q + o]: q receives +c_l, q + o receives -c_l (the force's addition, negated).
+    of_arrays = lambda arrays, ls, l_dots, t: local(eqx.combine(arrays, static), ls, l_dots, t)
+    _, pullback = jax.vjp(of_arrays, arrays, separations(X), separations(V), t)
+    c_arrays, c_l, c_l_dot, c_t = pullback(c_local)
+    # l = X[q] - X[q + o]: q receives +c_l, q + o receives -c_l (`grid_scatter`'s addition, negated).
     n, d = x.shape
     back = lambda c_k: (-grid_scatter(g, c_k, X)).reshape(d, n).T
     return c_arrays, back(c_l), back(c_l_dot), c_t
 
 
-_grid_force_reverse = _with_reverse_rule(_grid_force_plain, _grid_pullback)
+def _grid_pair_gradients(g, ls, l_dots, t):
+    return [pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(zip(ls, l_dots))]
+
+
+def _grid_pullback(arrays, static, x, v, t, c):
+    g = eqx.combine(arrays, static)
+    C = to_grid(g.shape, c)
+    # The force adds -a at q and +a at q + o, so each pair's cotangent is C[q + o] - C[q].
+    c_pairs = [-s for s in grid_separations(g.shape, g.offsets, C)]
+    return grid_local_vjp(_grid_pair_gradients, arrays, static, x, v, t, c_pairs)
+
+
+_grid_force_reverse = with_reverse_rule(_grid_force_plain, _grid_pullback)
 
 
 def grid_force(g, x, v, t, *, reverse_mode: bool = False):

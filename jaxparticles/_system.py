@@ -12,7 +12,7 @@ from ._constraints import HardConstraint
 from ._forces.base import AbstractDirectForce, AbstractDissipation, AbstractForce, AbstractPotential
 from ._hessian import AutodiffHessian, Linearisation
 from ._particles import Particles, kinetic_energy
-from ._solver.base import is_explicit
+from ._solver.base import evaluates_only
 
 # Adjoints that differentiate in reverse mode only. (Not BacksolveAdjoint: its own solver may
 # be implicit, and would take `jax.jvp` of the vector field's vjp.)
@@ -45,16 +45,17 @@ def derive_force(forces, x, v, m, t, *, reverse_mode: bool = False) -> Float[Arr
     return f
 
 
-def linearise(forces, x, v, m, t) -> Linearisation:
+def linearise(forces, x, v, m, t, *, reverse_mode: bool = False) -> Linearisation:
     r"""`forces` linearised at positions `x`, velocities `v` `(N, d)`, masses `m` `(N,)`, time
     `t`, for an implicit step: symmetric positive semi-definite approximations of the stiffness
     $\partial^2 U/\partial x^2$ and damping $\partial^2 D/\partial v^2$. A force's own
     `hessian` where it has one (pair and grid interactions: per-pair blocks, projected), the
     exact Hessians of the other potentials' and dissipations' summed energies (`jax.linearize`);
-    direct forces are not in it (see `jaxparticles._hessian`)."""
+    direct forces are not in it (see `jaxparticles._hessian`). With `reverse_mode`, pair and
+    grid interactions' blocks carry their reverse rules (no forward mode)."""
     parts, potentials, dissipations = [], [], []
     for g in forces:
-        h = g.hessian(x, v, t)
+        h = g.hessian(x, v, t, reverse_mode=reverse_mode)
         if h is not None:
             parts.append(h)
             continue
@@ -122,7 +123,8 @@ class VectorField(eqx.Module):
     # None when empty: an empty tuple inside the vector field's pytree breaks
     # diffrax.BacksolveAdjoint (`eqx.tree_at` on its solver state rejects `()`).
     forces: tuple[AbstractForce, ...] | None
-    # Whether pair and grid forces carry their hand-organised reverse rule (no forward mode).
+    # Whether pair and grid forces and their linearisations' blocks carry their hand-organised
+    # reverse rules (no forward mode).
     reverse_mode: bool = eqx.field(static=True)
     # Hard constraints (None when there are none) and the lineax solver of their multipliers.
     constraints: tuple[HardConstraint, ...] | None = None
@@ -139,7 +141,7 @@ class VectorField(eqx.Module):
 
     def linearise(self, x, v, m, t) -> Linearisation:
         """The forces linearised at `(x, v, t)` for an implicit step; see `linearise`."""
-        return linearise(self.forces or (), x, v, m, t)
+        return linearise(self.forces or (), x, v, m, t, reverse_mode=self.reverse_mode)
 
     def total_force(self, x, v, m, free, t) -> Float[Array, "N d"]:
         r"""The applied forces plus the hard constraints' force $J^\top \lambda$ (N) `(N, d)`;
@@ -264,10 +266,10 @@ class System(eqx.Module):
         [`specialize`d][jaxparticles.AbstractForce.specialize] (what is concrete now kept
         static, before the solve traces every leaf), and, when the adjoint is reverse-only
         (`diffrax.RecursiveCheckpointAdjoint`) and the solver never differentiates the vector
-        field (an explicit one), pair and grid forces with their faster hand-organised reverse
-        rules. `colliders=False` leaves the colliders' soft contact out (the hard and exact
+        field (an explicit one, or an implicit step's linearised solve), pair and grid forces
+        and their linearisations' blocks with their faster hand-organised reverse rules. `colliders=False` leaves the colliders' soft contact out (the hard and exact
         contact models handle them themselves)."""
-        reverse = isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and is_explicit(solver)
+        reverse = isinstance(adjoint, _REVERSE_ONLY_ADJOINTS) and evaluates_only(solver)
         forces = self._all if colliders else self.forces
         return VectorField(tuple(f.specialize() for f in forces) or None, reverse, self._constraints,
                            self.constraint_solver)

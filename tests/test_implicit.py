@@ -78,6 +78,67 @@ def test_linearised_stiffness_is_each_pairs_hessian_projected_to_its_positive_pa
     assert np.linalg.eigvalsh(dense).min() > -1e-10
 
 
+class _AnisotropicDamped(_Anisotropic):
+    """`_Anisotropic` with a dissipation not quadratic in l̇: k/8 |l̇|⁴ + k/2 (l̇·l)²."""
+
+    def pair_dissipation(self, l, l_dot, t):
+        return self.k * (0.125 * jnp.sum(l_dot * l_dot, axis=-1) ** 2 + 0.5 * jnp.sum(l_dot * l, axis=-1) ** 2)
+
+
+def _without_tables(springs):
+    """The same springs without their incidence tables: the segment-sum path."""
+    return eqx.tree_at(lambda s: s.incidence, springs, None, is_leaf=lambda v: v is None)
+
+
+@pytest.mark.parametrize("kind", ["grid", "springs", "springs-no-tables", "anisotropic"])
+def test_linearisation_reverse_rules_equal_forward_derivatives_of_the_plain_blocks(x64, kind):
+    # `simulate`'s default (reverse-only adjoint, linearised implicit step) builds the pair and
+    # grid blocks with their reverse rules: their derivatives in x, v and the parameters equal
+    # forward-mode derivatives of the blocks as jax derives them, on the grid path (13-offset
+    # stencil of a cloth with bend springs), the pair path with and without incidence tables,
+    # and a non-radial pair energy and dissipation (the eigendecomposition's blocks).
+    rng = np.random.default_rng(3)
+    if kind == "grid":
+        p, system = jp.scenes.cloth(4, 3, stiffness=300.0, damping=0.7, bend=True, drag=0.1, layout="grid")
+        theta = jnp.array([300.0, 0.7])
+        g = system.forces[1]
+        build = lambda th: eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system,
+                                       ((th[0],) * len(g.offsets), (th[1],) * len(g.offsets)))
+    elif kind == "anisotropic":
+        p, _ = jp.scenes.rope(n=5)
+        theta = jnp.array([40.0])
+        build = lambda th: jp.System([_AnisotropicDamped(jnp.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 2]]), th[0])])
+    else:
+        p, base = jp.scenes.cloth(4, 3, stiffness=300.0, damping=0.7, bend=True)
+        theta = jnp.array([300.0, 0.7])
+        springs = base.forces[1] if kind == "springs" else _without_tables(base.forces[1])
+        build = lambda th: eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping),
+                                       jp.System([base.forces[0], springs]), (th[0], th[1]))
+    x = p.x + 0.05 * jnp.asarray(rng.normal(size=p.x.shape))
+    v = jnp.asarray(rng.normal(size=p.x.shape))
+    z = jnp.asarray(rng.normal(size=p.x.shape))
+
+    def products(field_of):
+        def f(th, x, v):
+            lin = field_of(build(th)).linearise(x, v, p.m, 0.0)
+            out = jnp.sin(lin.stiffness_mv(z)) + jnp.cos(lin.damping_mv(z)) + lin.diagonal(0.3, 0.1, z)
+            return jnp.concatenate([out.ravel(), *[b.ravel() for *_, b in lin.grid_blocks(0.3, 0.1) + lin.pair_blocks(0.3, 0.1)]])
+        return f
+
+    reverse = lambda s: s.prepare(jp.ImplicitEuler(), diffrax.RecursiveCheckpointAdjoint())
+    plain = lambda s: s.prepare(jp.ImplicitEuler(), diffrax.ForwardMode())
+    assert reverse(build(theta)).reverse_mode and not plain(build(theta)).reverse_mode
+    assert not build(theta).prepare(jp.ImplicitEuler(newton=True), diffrax.RecursiveCheckpointAdjoint()).reverse_mode
+    fast, slow = products(reverse), products(plain)
+    np.testing.assert_allclose(fast(theta, x, v), slow(theta, x, v), rtol=1e-14, atol=1e-14)
+    got = jax.jit(jax.jacrev(fast, argnums=(0, 1, 2)))(theta, x, v)
+    expected = jax.jit(jax.jacfwd(slow, argnums=(0, 1, 2)))(theta, x, v)
+    # (The blocks of springs do not depend on v: their damping block is k_d û ûᵀ.)
+    assert all(np.abs(np.asarray(b)).max() > 0 for b in (expected if kind == "anisotropic" else expected[:2]))
+    for a, b in zip(got, expected):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.abs(np.asarray(expected[1])).max())
+
+
 def test_positive_part_has_finite_derivatives_at_repeated_eigenvalues(x64):
     # A spring's Hessian in 3-d has two equal transverse eigenvalues; eigh's own derivative is
     # NaN there. The Daleckii–Krein derivative is finite and matches central differences.

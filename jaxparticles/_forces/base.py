@@ -51,12 +51,13 @@ class AbstractForce(eqx.Module):
         with the other forces from their summed energies."""
         return None
 
-    def hessian(self, x: Float[Array, "N d"], v: Float[Array, "N d"], t: Scalar):
+    def hessian(self, x: Float[Array, "N d"], v: Float[Array, "N d"], t: Scalar, *, reverse_mode: bool = False):
         """This force's part of the linearisation an implicit step solves with (an
         `AbstractHessian` of `jaxparticles._hessian`: symmetric positive semi-definite products
         with its stiffness and damping), or `None` (the default) for
         [`jaxparticles.System`][] to take the exact Hessians of its energies together with the
-        other forces'. Pair and grid interactions return their per-pair blocks, projected."""
+        other forces'. Pair and grid interactions return their per-pair blocks, projected.
+        `reverse_mode`: it may carry a reverse-only rule (as `force_kernel`'s)."""
         return None
 
 
@@ -145,8 +146,8 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     def force_kernel(self):
         return functools.partial(_kernels.pair_force, self)
 
-    def hessian(self, x, v, t):
-        return _hessian.PairHessian.build(self, x, v, t)
+    def hessian(self, x, v, t, *, reverse_mode=False):
+        return _hessian.PairHessian.build(self, x, v, t, reverse_mode=reverse_mode)
 
     def potential_energy(self, x, m, t):
         del m
@@ -195,8 +196,8 @@ class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
     def force_kernel(self):
         return functools.partial(_kernels.grid_force, self)
 
-    def hessian(self, x, v, t):
-        return _hessian.GridHessian.build(self, x, v, t)
+    def hessian(self, x, v, t, *, reverse_mode=False):
+        return _hessian.GridHessian.build(self, x, v, t, reverse_mode=reverse_mode)
 
     def potential_energy(self, x, m, t):
         del m

@@ -8,15 +8,15 @@ import jax.tree_util as jtu
 
 # Solvers that only evaluate the vector field, never its Jacobian (a whitelist: implicit and
 # any future Jacobian-using solvers must see a vector field that supports `jax.jvp`), besides
-# the partitioned solvers that say they are explicit.
+# the partitioned solvers that say they do not differentiate it.
 _EXPLICIT_SOLVERS = (diffrax.AbstractERK, diffrax.Euler, diffrax.SemiImplicitEuler, diffrax.ReversibleHeun)
 
 
-def is_explicit(solver) -> bool:
-    """Whether `solver` only evaluates the vector field (never differentiates it), so that the
-    forces may carry reverse-only rules."""
+def evaluates_only(solver) -> bool:
+    """Whether `solver` only evaluates the vector field's forces and linearisation (never
+    differentiates them in forward mode: `jax.jvp`), so that they may carry reverse-only rules."""
     if isinstance(solver, AbstractPartitionedSolver):
-        return not solver.implicit
+        return not solver.differentiates_field
     return isinstance(solver, _EXPLICIT_SOLVERS)
 
 
@@ -81,8 +81,10 @@ class AbstractPartitionedSolver(diffrax.AbstractSolver):
 
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
-    # Whether a step differentiates the vector field (`jax.jvp`): then the forces must not carry
-    # their reverse-only rules (see `jaxparticles.System.prepare`).
+    # Whether a step differentiates the vector field's forces or linearisation (`jax.jvp`): then
+    # they must not carry their reverse-only rules (see `jaxparticles.System.prepare`).
+    differentiates_field: ClassVar[bool] = False
+    # Whether the steps are implicit: stable at any step size.
     implicit: ClassVar[bool] = False
 
     def func(self, terms, t0, y0, args):

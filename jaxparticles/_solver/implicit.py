@@ -91,6 +91,13 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{type(self).__name__}.{name}: expected a positive integer, got {value!r}")
 
+    @property
+    def differentiates_field(self) -> bool:
+        # Newton's method differentiates the forces (`jax.linearize` of its residual); the
+        # linearised step only evaluates them and their linearisation (whose blocks come from
+        # the energies, not from the forces) and solves with it.
+        return self.newton
+
     def init(self, terms, t0, t1, y0, args):
         return None
 

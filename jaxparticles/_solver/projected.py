@@ -4,7 +4,7 @@ import diffrax
 import equinox as eqx
 
 from .. import _constraints
-from .base import AbstractPartitionedSolver, is_explicit, vector_field_of
+from .base import AbstractPartitionedSolver, evaluates_only, vector_field_of
 
 
 class ProjectedSolver(AbstractPartitionedSolver):
@@ -37,8 +37,12 @@ class ProjectedSolver(AbstractPartitionedSolver):
             raise ValueError(f"ProjectedSolver.iterations: expected a positive integer, got {self.iterations!r}")
 
     @property
+    def differentiates_field(self) -> bool:
+        return not evaluates_only(self.solver)
+
+    @property
     def implicit(self) -> bool:
-        return not is_explicit(self.solver)
+        return getattr(self.solver, "implicit", False)
 
     @property
     def term_structure(self):
