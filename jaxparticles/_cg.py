@@ -14,8 +14,13 @@ conditional in a loop's body costs about as much as the vector work of the itera
 it. Here the iterations between two recomputations run in an inner loop of their own, and only
 the recomputation is conditional (once per `stabilise_every` steps).
 
-The stopping test is lineax's: the residual within `atol + rtol |b|` and the last update
-within `atol + rtol |y|`, both in `norm`, elementwise. A breakdown ($p \cdot A p$ not
+The stopping test is lineax's, on the system scaled to a right-hand side whose largest entry
+is 1 ($A y = b / \max|b|$, the solution scaled back): the residual within `atol + rtol |b|`
+and the last update within `atol + rtol |y|`, both in `norm`, elementwise. So `atol` is
+relative too, and a solve stops at the same accuracy whatever the scale of its right-hand
+side. That matters for the solves of lineax's derivative rules: a transposed or tangent solve's
+right-hand side is a cotangent or tangent, of any magnitude, and against an absolute `atol` one
+far below it would stop at once with the answer 0. A breakdown ($p \cdot A p$ not
 positive beyond rounding, so $A$ or $P$ is not positive definite, or $r \cdot P r = 0$ at a
 residual that is not small) stops the iterations and is reported (`lineax.RESULTS.breakdown`),
 as is running out of steps
@@ -94,6 +99,10 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         # lineax's threshold for p·Ap against r·z: a multiple of n eps.
         floor = 2 * 100 * float(np.finfo(dtype).eps) * size
         rtol, atol, norm = self.rtol, self.atol, self.norm
+        # The system scaled to a largest right-hand side entry of 1 (see the module).
+        scale = jnp.max(jnp.asarray([jnp.max(jnp.abs(leaf)) for leaf in leaves]))
+        scale = jnp.where(scale > 0, scale, 1.0)
+        vector = jax.tree.map(lambda b: b / scale, vector)
 
         b_scale = _scale(atol, rtol, vector)  # once, not in every iteration
 
@@ -149,7 +158,7 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         broke = broke | (~out_of_steps & residual_large(s))
         result = lx.RESULTS.where(broke, lx.RESULTS.breakdown,
                                   lx.RESULTS.where(out_of_steps, lx.RESULTS.max_steps_reached, lx.RESULTS.successful))
-        return y, result, {"num_steps": steps, "max_steps": self.max_steps}
+        return jax.tree.map(lambda y: y * scale, y), result, {"num_steps": steps, "max_steps": self.max_steps}
 
     def transpose(self, state, options):
         transposed = {}

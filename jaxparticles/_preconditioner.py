@@ -33,6 +33,7 @@ cloth. Without such a grid, the preconditioner is Jacobi's alone.
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -162,7 +163,24 @@ def coarse_matrix(lin, alpha, beta, agg: Aggregation, mass: Float[Array, "N"], m
     return jnp.transpose(out, (0, 2, 1, 3)).reshape(G * d, G * d)
 
 
-def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Array, "N"], d: int):
+class CoarseCorrection(eqx.Module):
+    r"""$r \mapsto P A_c^{-1} P^\top r$ `(N, d) -> (N, d)`: the coarse part of the two-level
+    preconditioner, from the Cholesky factor `L` of $A_c$ on the blocks of a grid of `shape`;
+    zero where the factorisation failed (`ok` false) and on pinned particles (`mask` 0)."""
+
+    shape: tuple[int, ...] = eqx.field(static=True)
+    L: Array
+    ok: Array
+    mask: Array
+
+    def __call__(self, r):
+        agg = Aggregation(self.shape)
+        rc = agg.restrict(r * self.mask[:, None])
+        zc = jax.scipy.linalg.cho_solve((self.L, True), rc.reshape(-1)).reshape(rc.shape)
+        return jnp.where(self.ok, agg.prolong(zc) * self.mask[:, None], 0.0)
+
+
+def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Array, "N"], d: int) -> CoarseCorrection | None:
     r"""The coarse part $r \mapsto P A_c^{-1} P^\top r$ `(N, d) -> (N, d)` of the two-level
     preconditioner for the step matrix $M + \alpha D + \beta K$ of the linearisation `lin`, or
     `None` where no grid interaction lays out every particle. No derivative flows through it:
@@ -177,10 +195,4 @@ def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Arr
     L = jnp.linalg.cholesky(A)
     ok = jnp.all(jnp.isfinite(L))
     L = jnp.where(ok, L, jnp.eye(L.shape[0], dtype=L.dtype))
-
-    def apply(r):
-        rc = agg.restrict(r * mask[:, None])
-        zc = jax.scipy.linalg.cho_solve((L, True), rc.reshape(-1)).reshape(rc.shape)
-        return jnp.where(ok, agg.prolong(zc) * mask[:, None], 0.0)
-
-    return apply
+    return CoarseCorrection(tuple(shape), L, ok, mask)

@@ -27,18 +27,45 @@ def _jacobi(A):
 def test_solves_like_a_dense_solve_and_stops_where_lineax_cg_stops(x64):
     # A 60 x 60 symmetric positive definite system of condition number 1e4, Jacobi-preconditioned:
     # the solution equals numpy's to the tolerance's accuracy, and the iterations (with the true
-    # residual recomputed every 10 steps) stop at the same step as lineax.CG's, which uses the
-    # same stopping test and the same recomputation inside one loop.
+    # residual recomputed every 10 steps) stop at the same step as lineax.CG's on the system
+    # scaled to a largest right-hand side entry of 1, which uses the same stopping test and the
+    # same recomputation inside one loop.
+    # (A power of two apart, the two scalings round alike.)
     A, b = map(jnp.asarray, _spd(60, 0))
+    b = b / jnp.max(jnp.abs(b))
     operator = lx.MatrixLinearOperator(A, PSD)
     options = {"preconditioner": _jacobi(A)}
     tol = dict(rtol=1e-12, atol=1e-12, norm=optx.rms_norm, max_steps=1000)
-    ours = lx.linear_solve(operator, b, ConjugateGradient(**tol), options=options)
+    ours = lx.linear_solve(operator, 4.0 * b, ConjugateGradient(**tol), options=options)
     theirs = lx.linear_solve(operator, b, lx.CG(**tol), options=options)
-    np.testing.assert_allclose(ours.value, np.linalg.solve(A, b), rtol=1e-8, atol=1e-8 * np.abs(np.linalg.solve(A, b)).max())
+    exact = np.linalg.solve(A, 4.0 * b)
+    np.testing.assert_allclose(ours.value, exact, rtol=1e-8, atol=1e-8 * np.abs(exact).max())
     assert ours.result == lx.RESULTS.successful
     assert 10 < int(ours.stats["num_steps"]) == int(theirs.stats["num_steps"])
-    np.testing.assert_allclose(ours.value, theirs.value, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(ours.value, 4.0 * theirs.value, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_tolerances_are_relative_to_the_right_hand_side(dtype, request):
+    # A⁻¹(s b) = s A⁻¹ b in the same number of steps, for scales s far below and above `atol`:
+    # the stopping test is on the system scaled to a largest right-hand side entry of 1, so a
+    # tiny right-hand side (a derivative rule's cotangent) is solved as accurately as any
+    # other. (Powers of two, so that the scaled systems round alike and the steps are equal.)
+    if dtype == "float64":
+        request.getfixturevalue("x64")
+    A, b = _spd(40, 5, condition=1e3)
+    A, b = jnp.asarray(A, dtype), jnp.asarray(b, dtype)
+    solver = ConjugateGradient(rtol=1e-4, atol=1e-4, norm=optx.rms_norm, max_steps=500)
+    operator = lx.MatrixLinearOperator(A, PSD)
+    solve = jax.jit(lambda b: lx.linear_solve(operator, b, solver, options={"preconditioner": _jacobi(A)}))
+    one = solve(b)
+    exact = np.linalg.solve(np.asarray(A, np.float64), np.asarray(b, np.float64))
+    assert np.abs(np.asarray(one.value) - exact).max() < 1e-2 * np.abs(exact).max()
+    for s in (2.0**-80, 2.0**-40, 2.0**40):
+        scaled = solve(jnp.asarray(s, dtype) * b)
+        assert scaled.result == lx.RESULTS.successful
+        assert int(scaled.stats["num_steps"]) == int(one.stats["num_steps"]) > 5
+        np.testing.assert_array_equal(np.asarray(scaled.value) / s, one.value)
 
 
 def test_derivatives_of_the_solution_are_the_implicit_ones_in_both_modes(x64):

@@ -297,6 +297,37 @@ def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver
         np.testing.assert_allclose(forward, grads[0][0], rtol=1e-8)
 
 
+@pytest.mark.parametrize("solver", [jp.ImplicitEuler(), jp.ImplicitMidpoint()], ids=["euler", "midpoint"])
+def test_gradients_do_not_depend_on_the_scale_of_the_loss(x64, solver):
+    # The derivative is linear in the loss: grad(s L) = s grad(L) for any s. The solves of the
+    # reverse pass (and forward mode's tangent solves) have right-hand sides proportional to s;
+    # with tolerances absolute in them, a tiny s would stop them at 0 and lose the gradient.
+    # Default tolerances, a 6 x 6 grid cloth at k = 1e5 N/m from random velocities (stretching,
+    # so the damping matters; the two-level preconditioner on),
+    # in reverse mode (the default adjoint) and forward mode.
+    p, system = jp.scenes.cloth(6, 6, mass=0.5, stiffness=1e5, damping=2.0, bend=True, layout="grid")
+    p = jp.Particles(p.x, 0.3 * jax.random.normal(jax.random.key(0), p.x.shape) * p.free[:, None], p.m, p.pinned)
+    solver = eqx.tree_at(lambda s: s.two_level, solver, True, is_leaf=lambda v: v is None)
+    families = len(system.forces[1].offsets)
+
+    def loss(theta, adjoint):
+        s = eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system,
+                        ((theta[0],) * families, (theta[1],) * families))
+        x = jp.simulate(s, p, solver=solver, t1=0.25, dt=1 / 60, adjoint=adjoint).x[-1]
+        return jnp.mean((x - p.x) ** 2)
+
+    theta = jnp.array([1e5, 2.0])
+    for scale in (1.0, 1e-12):
+        reverse = jax.jit(jax.grad(lambda th: scale * loss(th, diffrax.RecursiveCheckpointAdjoint())))(theta) / scale
+        forward = jax.jit(jax.jacfwd(lambda th: scale * loss(th, diffrax.ForwardMode())))(theta) / scale
+        if scale == 1.0:
+            expected = forward
+            np.testing.assert_allclose(reverse, expected, rtol=1e-6)
+        else:
+            np.testing.assert_allclose(reverse, expected, rtol=1e-6)
+            np.testing.assert_allclose(forward, expected, rtol=1e-6)
+
+
 def _grid_cloth(nx, ny, k, layout="grid"):
     return jp.scenes.cloth(nx, ny, mass=0.5, stiffness=k, damping=2.0, bend=True, layout=layout)
 

@@ -33,6 +33,7 @@ rules), never through the iterations. A solve that does not converge is a failed
 failure), never a silently wrong step.
 """
 
+import functools
 from typing import ClassVar
 
 import diffrax
@@ -114,7 +115,15 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         y1, result = _step(self, vector_field_of(terms, self), t0, t1, y0, args)
         return y1, None, dict(y0=y0, y1=y1), None, result
 
-    def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
+    def _coarse(self, lin, m, mask, h, d):
+        """The two-level preconditioner's coarse correction, or `None` (Jacobi's alone)."""
+        use = self.two_level if self.two_level is not None else m.shape[0] >= MIN_TWO_LEVEL
+        return coarse_correction(lin, self.theta * h, (self.theta * h) ** 2, m, mask[:, 0], d) if use else None
+
+    def _solver_of(self, lin, diagonal, coarse, mask, mass, h):
+        """`solve(rhs, throw=False) -> (Δ, failed)`: conjugate gradients with the step matrix
+        $M + \theta h \tilde D + \theta^2 h^2 \tilde K$ of `lin` on the free particles (the
+        identity on the pinned ones), preconditioned by `1/diagonal` and `coarse`."""
         theta = self.theta
         alpha, beta = theta * h, (theta * h) ** 2
 
@@ -134,25 +143,26 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
         boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
         tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
-        struct = jax.eval_shape(lambda: f0)
+        struct = jax.ShapeDtypeStruct(diagonal.shape, diagonal.dtype)
         operator = lx.FunctionLinearOperator(matrix, struct, tags=tags)
-        use = self.two_level if self.two_level is not None else m.shape[0] >= MIN_TWO_LEVEL
-        coarse = coarse_correction(lin, alpha, beta, m, mask[:, 0], f0.shape[1]) if use else None
         if coarse is None:
             preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal), tags)
         else:
             preconditioner = lx.FunctionLinearOperator(lambda r: boost * (r / diagonal + coarse(r)), struct, tags=tags)
-        rtol, atol, _, _ = self._tolerances(f0.dtype)
+        rtol, atol, _, _ = self._tolerances(diagonal.dtype)
         cg = ConjugateGradient(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
 
-        def solve(rhs):
-            # Scaled to a largest entry of 1, so that the tolerances are relative (a mean of
-            # squares would underflow near equilibrium). The solution does not depend on the
-            # scale: no derivative flows through it.
-            scale = jax.lax.stop_gradient(jnp.max(jnp.abs(rhs)))
-            scale = jnp.where(scale > 0, scale, 1.0)
-            sol = lx.linear_solve(operator, rhs / scale, cg, options={"preconditioner": preconditioner}, throw=False)
-            return sol.value * scale * mask, sol.result != lx.RESULTS.successful
+        def solve(rhs, throw=False):
+            # (`ConjugateGradient` scales each right-hand side to a largest entry of 1, so that
+            # its tolerances are relative, in the derivative rules' solves too.)
+            sol = lx.linear_solve(operator, rhs, cg, options={"preconditioner": preconditioner}, throw=throw)
+            return sol.value * mask, sol.result != lx.RESULTS.successful
+
+        return solve
+
+    def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
+        theta = self.theta
+        solve = self._solver_of(lin, diagonal, self._coarse(lin, m, mask, h, f0.shape[1]), mask, mass, h)
 
         # Baraff–Witkin's linearised step, then simplified-Newton corrections with the same matrix.
         dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
@@ -209,13 +219,14 @@ def _step(solver, field, t0, t1, y0, args):
     t = t0 + theta * h
     mask = jnp.asarray(free, x0.dtype)[:, None]
     mass = m[:, None]
+    iterations = solver.default_iterations if solver.iterations is None else solver.iterations
+    if field.reverse_mode and iterations == 1 and not solver.newton:
+        arrays, static = eqx.partition(field, eqx.is_array)
+        dv, failed = _one_solve(solver, static, arrays, x0, v0, m, mask, h, t)
+        return (x0 + h * (v0 + theta * dv), v0 + dv), _failed_if(failed)
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
-    # The step matrix's diagonal, M + θh D_ii + θ²h² K_ii (1 on pinned rows): the Jacobi
-    # preconditioner of the linear solves and the scaling of Newton's residual. It changes
-    # iterations and tests, not solutions: no derivative.
-    alpha, beta = theta * h, (theta * h) ** 2
-    diagonal = jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, x0)) * mask + (1 - mask))
+    diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
     dv, result = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
     if solver.newton:
         dv, newton_result = solver._newton(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, dv)
@@ -223,6 +234,80 @@ def _step(solver, field, t0, t1, y0, args):
     v1 = v0 + dv
     x1 = x0 + h * (v0 + theta * dv)
     return (x1, v1), result
+
+
+def _diagonal(lin, mass, mask, alpha, beta, like):
+    # The step matrix's diagonal, M + θh D_ii + θ²h² K_ii (1 on pinned rows): the Jacobi
+    # preconditioner of the linear solves and the scaling of Newton's residual. It changes
+    # iterations and tests, not solutions: no derivative.
+    return jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, like)) * mask + (1 - mask))
+
+
+# -- one linearised solve with its own reverse rule ----------------------------------------------
+#
+# With one solve a step (`ImplicitEuler`'s default) the step is Δv = A(s)⁻¹ b(s), s the state
+# and the system's parameters, A = M + θh D̃ + θ²h² K̃ and b = h f - θh² K̃ v, both from the same
+# linearisation. Its reverse pass is the implicit function theorem for the residual
+# r(s, Δv) = b(s) - A(s) Δv: with λ = A⁻¹ c (A is symmetric), the cotangent of s is that of
+# r(·, Δv) at λ, one pullback through
+#     h f - K̃ (θh² v + θ²h² Δv) - θh D̃ Δv - M Δv,
+# where lineax's rule for the solve and the right-hand side's own derivative take two products
+# with K̃ in reverse. The forward pass saves the pullback of the forces and the linearisation
+# (`jax.vjp`), so the reverse pass neither rebuilds them nor re-solves forward. Reverse mode
+# only (a `custom_vjp`): `_step` uses it where the forces carry their reverse rules.
+
+
+def _forces_and_linearisation(field, x0, v0, m, mask, t):
+    return field.total_force(x0, v0, m, mask[:, 0], t), field.linearise(x0, v0, m, t)
+
+
+def _one_solve_forward(solver, f0, lin, v0, m, mask, h):
+    theta = solver.theta
+    mass = m[:, None]
+    diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, v0)
+    coarse = solver._coarse(lin, m, mask, h, v0.shape[1])
+    solve = solver._solver_of(lin, diagonal, coarse, mask, mass, h)
+    dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
+    return dv, failed, (diagonal, coarse)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _one_solve(solver, static, arrays, x0, v0, m, mask, h, t):
+    """`(Δv, failed)` of the linearised step with one solve, for the vector field
+    `eqx.combine(arrays, static)`."""
+    f0, lin = _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
+    dv, failed, _ = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
+    return dv, failed
+
+
+def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t):
+    state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
+    (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
+    dv, failed, (diagonal, coarse) = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
+    return (dv, failed), (pullback, f0, lin, diagonal, coarse, dv, x0, v0, m, mask, h)
+
+
+def _one_solve_bwd(solver, static, residuals, cotangents):
+    pullback, f0, lin, diagonal, coarse, dv, x0, v0, m, mask, h = residuals
+    c_dv, _ = cotangents
+    theta = solver.theta
+    # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
+    # pass has no result to report it in).
+    solve = solver._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
+    lam, _ = solve(c_dv * mask, throw=True)
+
+    def residual(f0, lin, v0, m, h):
+        alpha, beta = theta * h, (theta * h) ** 2
+        b = h * f0 - lin.stiffness_mv(theta * h * h * v0 + beta * dv) - alpha * lin.damping_mv(dv) - m[:, None] * dv
+        return b * mask
+
+    _, residual_pullback = jax.vjp(residual, f0, lin, v0, m, h)
+    c_f0, c_lin, c_v0, c_m, c_h = residual_pullback(lam)
+    c_arrays, c_x0, c_v0_state, c_m_state, c_t = pullback((c_f0, c_lin))
+    return c_arrays, c_x0, c_v0 + c_v0_state, c_m + c_m_state, jnp.zeros_like(mask), c_h, c_t
+
+
+_one_solve.defvjp(_one_solve_fwd, _one_solve_bwd)
 
 
 def _failed_if(failed) -> diffrax.RESULTS:
