@@ -93,7 +93,9 @@ def largest_stable_step(p, system, k, side):
 
 
 def measure(p, system, solver, dt, window, controller=None):
-    """(forward s per second of motion, gradient s per second, gradient peak MiB, ok)."""
+    """(forward s per second of motion, gradient s per second, gradient peak MiB, ok, gradient
+    ok). A gradient whose reverse pass raises (a transposed solve that did not converge) is
+    reported as failed, with the forward pass's row kept."""
     run, grad, loss = make_run(p, solver, dt, window, controller)
     params = jnp.array([system.forces[1].stiffness[0], system.forces[1].damping[0]])
     run, grad = run.lower(system).compile(), grad.lower(params, system).compile()  # compiled once each
@@ -101,10 +103,14 @@ def measure(p, system, solver, dt, window, controller=None):
     forward = best_time(run, system) * scale
     x, ok = run(system)
     ok = bool(ok) and bool(jnp.all(jnp.isfinite(x)))
-    g_time = best_time(grad, params, system, repeats=2) * scale
-    ok = ok and bool(jnp.all(jnp.isfinite(grad(params, system))))
+    try:
+        g_time = best_time(grad, params, system, repeats=2) * scale
+        grad_ok = bool(jnp.all(jnp.isfinite(grad(params, system))))
+    except jax.errors.JaxRuntimeError as error:
+        print(f"  (gradient failed: {str(error).strip().splitlines()[-1][:160]})", file=sys.stderr)
+        g_time, grad_ok = float("nan"), False
     full_grad = grad if window == T1 else make_run(p, solver, dt, T1, controller)[1].lower(params, system).compile()
-    return forward, g_time, peak_mib(full_grad), ok
+    return forward, g_time, peak_mib(full_grad), ok, grad_ok
 
 
 def main(argv=None):
@@ -137,16 +143,17 @@ def main(argv=None):
             t = time.perf_counter()
             if "float64" in name:
                 with jax.enable_x64(True):
-                    fwd, g, mib, ok = measure(*cloth(args.side, k), solver, dt, window, controller)
+                    fwd, g, mib, ok, grad_ok = measure(*cloth(args.side, k), solver, dt, window, controller)
             else:
-                fwd, g, mib, ok = measure(p, system, solver, dt, window, controller)
-            results.append((name, dt, fwd, g, mib, ok))
+                fwd, g, mib, ok, grad_ok = measure(p, system, solver, dt, window, controller)
+            results.append((name, dt, fwd, g, mib, ok, grad_ok))
             if "Implicit" not in name and "Kvaerno" not in name and ok:
                 best_explicit = min(best_explicit, fwd)
             print(f"  ({name} at dt={dt:.3g}: measured in {time.perf_counter() - t:.0f} s)", file=sys.stderr)
-        for name, dt, fwd, g, mib, ok in results:
+        for name, dt, fwd, g, mib, ok, grad_ok in results:
             speedup = f"{best_explicit / fwd:8.1f}x faster" if ("Implicit" in name or "Kvaerno" in name) and ok else ""
             status = "" if ok else "   FAILED (non-finite or unconverged)"
+            status += "" if grad_ok else "   gradient FAILED (non-finite, or a reverse-pass solve did not converge)"
             print(f"{k:8.0e}  {name:<34} {dt:9.2e} {fwd:12.3f} {g:13.3f} {g / fwd:9.2f} {mib:9.1f}  {speedup}{status}")
         print(f"{'':8}  (symplectic Euler's largest stable step: {dt_max:.3e} s)")
 

@@ -40,6 +40,8 @@ import lineax as lx
 import numpy as np
 from jaxtyping import PyTree
 
+from ._relative import largest_entry
+
 
 def _dot(a, b):
     return sum(jnp.vdot(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
@@ -100,8 +102,7 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         floor = 2 * 100 * float(np.finfo(dtype).eps) * size
         rtol, atol, norm = self.rtol, self.atol, self.norm
         # The system scaled to a largest right-hand side entry of 1 (see the module).
-        scale = jnp.max(jnp.asarray([jnp.max(jnp.abs(leaf)) for leaf in leaves]))
-        scale = jnp.where(scale > 0, scale, 1.0)
+        scale = largest_entry(vector)
         vector = jax.tree.map(lambda b: b / scale, vector)
 
         b_scale = _scale(atol, rtol, vector)  # once, not in every iteration

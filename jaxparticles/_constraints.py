@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._forces.base import wrap_fn
+from ._relative import Relative
 from ._validation import as_float, as_index, check_index_range, check_scalar_or, concrete
 
 # Feedback against drift: C̈ = -ks C - kd Ċ is critically damped at ω = 10 rad/s (a 0.1 s decay).
@@ -320,16 +321,13 @@ def _solve(lin: _Linearised, x, w, rhs):
 
 
 def _scaled_solve(operator, rhs, solver, options=None):
-    """`operator⁻¹ rhs` (a pytree), solved for `rhs` scaled to a largest entry of 1, so that the
-    tolerances are relative; no derivative flows through the scale: the solution does not
-    depend on it. A solve that failed (unconverged, or non-finite from a blown-up state) gives
-    NaN, so that the state becomes non-finite: the one failure every driver raises, or returns
-    with throw=False."""
-    scale = jax.lax.stop_gradient(jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree.leaves(rhs)])))
-    scale = jnp.where(scale > 0, scale, 1.0)
-    sol = lx.linear_solve(operator, jax.tree.map(lambda a: a / scale, rhs), solver, options=options, throw=False)
+    """`operator⁻¹ rhs` (a pytree), each right-hand side scaled to a largest entry of 1, so that
+    the tolerances are relative, in the derivative rules' solves too (`Relative`). A solve that
+    failed (unconverged, or non-finite from a blown-up state) gives NaN, so that the state
+    becomes non-finite: the one failure every driver raises, or returns with throw=False."""
+    sol = lx.linear_solve(operator, rhs, Relative(solver), options=options, throw=False)
     ok = sol.result == lx.RESULTS.successful
-    return jax.tree.map(lambda a: jnp.where(ok, a * scale, jnp.nan), sol.value)
+    return jax.tree.map(lambda a: jnp.where(ok, a, jnp.nan), sol.value)
 
 
 def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:

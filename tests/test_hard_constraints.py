@@ -298,7 +298,7 @@ def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
     # J W Jᵀ, matrix-free and preconditioned by its band, against the dense SVD solve of the
     # same system; and the derivative of the height of the links near the pin (which swing down
     # about it) with respect to the link length, through the preconditioned solves, against
-    # central differences.
+    # central differences, and for the same loss scaled far down.
     n = 151
     x = jnp.stack([0.02 * jnp.arange(n), jnp.zeros(n)], axis=1)
     p = jp.Particles(x, m=0.01, pinned=[0])
@@ -318,6 +318,11 @@ def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
     grad = jax.jit(jax.grad(height))(0.02)
     assert abs(float(grad)) > 1.0
     np.testing.assert_allclose(grad, (height(0.02 + e) - height(0.02 - e)) / (2 * e), rtol=1e-6)
+    # The derivative is linear in the loss, and the reverse pass's solves, whose right-hand
+    # sides are its cotangents, stop relative to those: a loss 2^-40 times smaller (far below
+    # the solves' atol) has its gradient scaled by 2^-40, not truncated to 0.
+    tiny = jax.jit(jax.grad(lambda link: 2.0**-40 * height(link)))(0.02)
+    np.testing.assert_allclose(tiny * 2.0**40, grad, rtol=1e-12)
 
 
 def _thousand_link_rope(hanging: bool):

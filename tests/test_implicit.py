@@ -297,7 +297,8 @@ def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver
         np.testing.assert_allclose(forward, grads[0][0], rtol=1e-8)
 
 
-@pytest.mark.parametrize("solver", [jp.ImplicitEuler(), jp.ImplicitMidpoint()], ids=["euler", "midpoint"])
+@pytest.mark.parametrize("solver", [jp.ImplicitEuler(), jp.ImplicitMidpoint(), jp.ImplicitMidpoint(newton=True)],
+                         ids=["euler", "midpoint", "midpoint-newton"])
 def test_gradients_do_not_depend_on_the_scale_of_the_loss(x64, solver):
     # The derivative is linear in the loss: grad(s L) = s grad(L) for any s. The solves of the
     # reverse pass (and forward mode's tangent solves) have right-hand sides proportional to s;

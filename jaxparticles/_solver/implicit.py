@@ -28,7 +28,10 @@ With `newton=True` the nonlinear equations are solved instead, by Newton's metho
 linearised step: the exact θ-method.
 
 Gradients flow through both solves by implicit differentiation (lineax's and optimistix's
-rules), never through the iterations. A solve that does not converge is a failed step
+rules; with one linear solve a step and reverse-only forces, `_one_solve`'s rule, the same
+implicit function theorem in one pullback), never through the iterations. The conjugate
+gradients' tolerances are relative to each right-hand side, so the derivative rules' solves,
+whose right-hand sides are cotangents or tangents of any size, are as accurate as the step's. A solve that does not converge is a failed step
 (`diffrax.RESULTS.nonlinear_max_steps_reached`, raised or returned by `simulate` like every
 failure), never a silently wrong step.
 """
@@ -46,6 +49,7 @@ import optimistix as optx
 
 from .._cg import ConjugateGradient
 from .._preconditioner import coarse_correction
+from .._relative import Relative
 from .base import AbstractPartitionedSolver, vector_field_of
 
 # Particles from which a grid cloth's steps use the two-level preconditioner by default (about
@@ -199,11 +203,13 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             force_error = eps * (jnp.max(jnp.abs(x0)) * stiff + jnp.max(jnp.abs(v0)) * damp + jnp.abs(f0))
             floor = 10 * optx.rms_norm(mask * jacobi * h * force_error / mass)
             atol = jax.lax.stop_gradient(jnp.maximum(atol, floor))
+        # (The implicit adjoint's solves have cotangents or tangents of any size for right-hand
+        # sides: `Relative` makes its tolerances relative to them.)
         gmres = lx.GMRES(rtol=rtol, atol=atol, norm=optx.rms_norm)
         newton = optx.Newton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=gmres)
         sol = optx.root_find(residual, newton, jax.lax.stop_gradient(guess), args=(field, x0, v0, m, mask, h, t),
                              max_steps=self.max_newton_steps, throw=False,
-                             adjoint=optx.ImplicitAdjoint(linear_solver=gmres))
+                             adjoint=optx.ImplicitAdjoint(linear_solver=Relative(gmres)))
         return sol.value * mask, _failed_if(sol.result != optx.RESULTS.successful)
 
 
