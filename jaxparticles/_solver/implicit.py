@@ -31,9 +31,9 @@ Gradients flow through both solves by implicit differentiation (lineax's and opt
 rules; with one linear solve a step and reverse-only forces, `_one_solve`'s rule, the same
 implicit function theorem in one pullback), never through the iterations. The conjugate
 gradients' tolerances are relative to each right-hand side, so the derivative rules' solves,
-whose right-hand sides are cotangents or tangents of any size, are as accurate as the step's. A solve that does not converge is a failed step
-(`diffrax.RESULTS.nonlinear_max_steps_reached`, raised or returned by `simulate` like every
-failure), never a silently wrong step.
+whose right-hand sides are cotangents or tangents of any size, are as accurate as the step's.
+A solve that does not converge is a failed step (`diffrax.RESULTS.nonlinear_max_steps_reached`,
+raised or returned by `simulate` like every failure), never a silently wrong step.
 """
 
 import functools
@@ -164,12 +164,18 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
         return solve
 
+    def _first_solve(self, f0, lin, diagonal, v0, m, mask, h):
+        """Baraff–Witkin's linearised step: `(Δv, failed, solve, coarse)`, with the `solve` of
+        its matrix (`_solver_of`) and its coarse correction, for more solves with them."""
+        coarse = self._coarse(lin, m, mask, h, v0.shape[1])
+        solve = self._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
+        dv, failed = solve((h * f0 - self.theta * h * h * lin.stiffness_mv(v0)) * mask)
+        return dv, failed, solve, coarse
+
     def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
         theta = self.theta
-        solve = self._solver_of(lin, diagonal, self._coarse(lin, m, mask, h, f0.shape[1]), mask, mass, h)
-
         # Baraff–Witkin's linearised step, then simplified-Newton corrections with the same matrix.
-        dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
+        dv, failed, solve, _ = self._first_solve(f0, lin, diagonal, v0, m, mask, h)
         iterations = self.default_iterations if self.iterations is None else self.iterations
         for _ in range(iterations - 1):
             vt = v0 + theta * dv
@@ -269,11 +275,8 @@ def _forces_and_linearisation(field, x0, v0, m, mask, t):
 
 def _one_solve_forward(solver, f0, lin, v0, m, mask, h):
     theta = solver.theta
-    mass = m[:, None]
-    diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, v0)
-    coarse = solver._coarse(lin, m, mask, h, v0.shape[1])
-    solve = solver._solver_of(lin, diagonal, coarse, mask, mass, h)
-    dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
+    diagonal = _diagonal(lin, m[:, None], mask, theta * h, (theta * h) ** 2, v0)
+    dv, failed, _, coarse = solver._first_solve(f0, lin, diagonal, v0, m, mask, h)
     return dv, failed, (diagonal, coarse)
 
 
@@ -290,11 +293,11 @@ def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t):
     state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
     (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
     dv, failed, (diagonal, coarse) = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
-    return (dv, failed), (pullback, f0, lin, diagonal, coarse, dv, x0, v0, m, mask, h)
+    return (dv, failed), (pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h)
 
 
 def _one_solve_bwd(solver, static, residuals, cotangents):
-    pullback, f0, lin, diagonal, coarse, dv, x0, v0, m, mask, h = residuals
+    pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h = residuals
     c_dv, _ = cotangents
     theta = solver.theta
     # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
