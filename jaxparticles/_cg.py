@@ -20,7 +20,22 @@ and the last update within `atol + rtol |y|`, both in `norm`, elementwise. So `a
 relative too, and a solve stops at the same accuracy whatever the scale of its right-hand
 side. That matters for the solves of lineax's derivative rules: a transposed or tangent solve's
 right-hand side is a cotangent or tangent, of any magnitude, and against an absolute `atol` one
-far below it would stop at once with the answer 0. A breakdown ($p \cdot A p$ not
+far below it would stop at once with the answer 0.
+
+With the `operator_norm` option (an estimate of $\|A\|_2$, a scalar), a solve also stops, and
+succeeds, once its residual is within the rounding of its own arithmetic:
+
+$$\|r\| \le c\,\varepsilon\,\big(\|b\| + \|A\|\,\|y\|\big)$$
+
+in `norm`, with $c$ = `rounding` (default 10). Then $y$ solves exactly a system within a relative $c\,\varepsilon$ of $A$ and $b$
+(its normwise backward error; Rigal & Gaches, *On the compatibility of a given solution with
+the data of a linear system*, J. ACM 14, 1967; Arioli, Duff & Ruiz, *Stopping criteria for
+iterative solvers*, SIAM J. Matrix Anal. Appl. 13, 1992), which is as much as the precision
+can give: a residual computed in it carries errors of about $\varepsilon\,|A|\,|y|$ itself.
+Where $\kappa(A)\,\varepsilon$ exceeds `rtol`, as for stiff float32 cloth whose solution is
+large on soft modes, the relative test above cannot be met at all and the iterations would
+stagnate at that floor until `max_steps`. An underestimate of $\|A\|$ (the largest diagonal
+entry) only lowers the floor. A breakdown ($p \cdot A p$ not
 positive beyond rounding, so $A$ or $P$ is not positive definite, or $r \cdot P r = 0$ at a
 residual that is not small) stops the iterations and is reported (`lineax.RESULTS.breakdown`),
 as is running out of steps
@@ -64,12 +79,14 @@ def _scaled_norm(norm, a, scale):
 class ConjugateGradient(lx.AbstractLinearSolver):
     """Preconditioned conjugate gradients for symmetric positive (semi-)definite operators,
     with the `preconditioner` option (a positive semi-definite `lineax.AbstractLinearOperator`;
-    default the identity). See `jaxparticles._cg`.
+    default the identity) and the `operator_norm` option (an estimate of the operator's norm,
+    for the rounding-floor test; default none). See `jaxparticles._cg`.
 
     - `rtol`, `atol`: the stopping tolerances (see the module).
     - `norm`: the norm of the stopping test, e.g. `optimistix.rms_norm`.
     - `max_steps`: iterations before the solve fails.
     - `stabilise_every`: steps between recomputations of the true residual, or `None`.
+    - `rounding`: the factor $c$ of the rounding floor (with the `operator_norm` option).
     """
 
     rtol: float
@@ -77,6 +94,7 @@ class ConjugateGradient(lx.AbstractLinearSolver):
     norm: Callable[[PyTree], Any]
     max_steps: int
     stabilise_every: int | None = 10
+    rounding: float = 10.0
 
     def __check_init__(self):
         if self.stabilise_every is not None and self.stabilise_every < 1:
@@ -106,13 +124,22 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         vector = jax.tree.map(lambda b: b / scale, vector)
 
         b_scale = _scale(atol, rtol, vector)  # once, not in every iteration
+        operator_norm = options.get("operator_norm")
+        if operator_norm is not None:
+            eps_scale = self.rounding * float(np.finfo(dtype).eps)
+            b_floor, y_floor = eps_scale * norm(vector), eps_scale * jax.lax.stop_gradient(operator_norm)
+
+        def at_floor(s):  # the residual within rounding of b - A y (see the module)
+            if operator_norm is None:
+                return jnp.asarray(False)
+            return norm(s[2]) <= b_floor + y_floor * norm(s[1])
 
         def residual_large(s):
-            return _scaled_norm(norm, s[2], b_scale) > 1
+            return (_scaled_norm(norm, s[2], b_scale) > 1) & ~at_floor(s)
 
         def unconverged(s):
             diff, y = s[:2]
-            return residual_large(s) | (_scaled_norm(norm, diff, _scale(atol, rtol, y)) > 1)
+            return residual_large(s) | ((_scaled_norm(norm, diff, _scale(atol, rtol, y)) > 1) & ~at_floor(s))
 
         def running(s):
             gamma, steps, broke = s[4:]
@@ -162,13 +189,13 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         return jax.tree.map(lambda y: y * scale, y), result, {"num_steps": steps, "max_steps": self.max_steps}
 
     def transpose(self, state, options):
-        transposed = {}
+        transposed = {k: v for k, v in options.items() if k == "operator_norm"}
         if "preconditioner" in options:
             transposed["preconditioner"] = options["preconditioner"].transpose()
         return state.transpose(), transposed
 
     def conj(self, state, options):
-        conjugated = {}
+        conjugated = {k: v for k, v in options.items() if k == "operator_norm"}
         if "preconditioner" in options:
             conjugated["preconditioner"] = lx.conj(options["preconditioner"])
         return lx.conj(state), conjugated

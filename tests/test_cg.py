@@ -125,3 +125,37 @@ def test_a_failed_solve_is_reported_never_returned_as_converged(case):
     assert bool(jnp.all(jnp.isfinite(sol.value)))
     with pytest.raises(Exception, match="breakdown|maximum number of solver steps"):
         jax.block_until_ready(lx.linear_solve(lx.MatrixLinearOperator(A, PSD), b, solver, options=options))
+
+
+def test_a_solve_at_the_rounding_floor_succeeds_with_the_backward_error_of_its_precision():
+    # A backward-Euler step's matrix M + h² K for a chain of 200 unit masses and stiff springs
+    # (h² k / m = 1e6, condition number 4e6), in float32, with a smooth right-hand side (a
+    # cotangent of a loss of the positions): the solution is large on the soft modes, so a
+    # residual computed in float32 carries errors of about eps |A| |y|, above rtol |b|. Without
+    # the operator's norm the iterations stagnate there and the solve runs out of steps; with
+    # it the solve stops there, successfully, and its answer solves a system within a small
+    # multiple of eps of (A, b): the normwise backward error ||b - A y|| / (||A|| ||y|| + ||b||),
+    # in float64.
+    n = 200
+    laplacian = 2 * np.eye(n) - np.eye(n, k=1) - np.eye(n, k=-1)
+    laplacian[0, 0] = laplacian[-1, -1] = 1
+    A64 = np.eye(n) + 1e6 * laplacian
+    b64 = np.cos(np.pi * np.arange(n) / n) + 0.1 * np.random.default_rng(0).normal(size=n)
+    A, b = jnp.asarray(A64, jnp.float32), jnp.asarray(b64, jnp.float32)
+    operator = lx.MatrixLinearOperator(A, PSD)
+    solver = ConjugateGradient(rtol=3.5e-4, atol=3.5e-4, norm=optx.rms_norm, max_steps=3000)
+    floor = {"preconditioner": _jacobi(A), "operator_norm": jnp.max(jnp.diag(A))}
+    solve = jax.jit(lambda b, options: lx.linear_solve(operator, b, solver, options=options, throw=False))
+    stuck = solve(b, {"preconditioner": _jacobi(A)})
+    assert stuck.result == lx.RESULTS.max_steps_reached
+    floored = solve(b, floor)
+    assert floored.result == lx.RESULTS.successful
+    y = np.asarray(floored.value, np.float64)
+    backward_error = np.linalg.norm(b64 - A64 @ y) / (np.linalg.norm(A64, 2) * np.linalg.norm(y) + np.linalg.norm(b64))
+    assert backward_error < solver.rounding * float(np.finfo(np.float32).eps)
+    # The transposed solve of a reverse pass gets the same floor (without it, it would raise):
+    # grad of b · A(θ)⁻¹ b with A(θ) = θ A at θ = 1 is -λ · A y with λ = A⁻ᵀ b, the same system
+    # as y's, so -y · A y.
+    value = lambda theta: jnp.dot(b, lx.linear_solve(lx.MatrixLinearOperator(theta * A, PSD), b, solver,
+                                                     options=floor).value)
+    np.testing.assert_allclose(jax.jit(jax.grad(value))(jnp.float32(1.0)), -(y @ A64 @ y), rtol=1e-4)

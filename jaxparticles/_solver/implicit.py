@@ -156,10 +156,15 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         rtol, atol, _, _ = self._tolerances(diagonal.dtype)
         cg = ConjugateGradient(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
 
+        # The largest diagonal entry, a lower bound of the matrix's norm, for conjugate gradients'
+        # rounding floor: a solve whose residual is down to the rounding of its own products
+        # succeeds, where float32's precision cannot reach `rtol` (stiff cloth's soft modes).
+        options = {"preconditioner": preconditioner, "operator_norm": jnp.max(diagonal)}
+
         def solve(rhs, throw=False):
             # (`ConjugateGradient` scales each right-hand side to a largest entry of 1, so that
             # its tolerances are relative, in the derivative rules' solves too.)
-            sol = lx.linear_solve(operator, rhs, cg, options={"preconditioner": preconditioner}, throw=throw)
+            sol = lx.linear_solve(operator, rhs, cg, options=options, throw=throw)
             return sol.value * mask, sol.result != lx.RESULTS.successful
 
         return solve
