@@ -25,6 +25,7 @@ gradients); nothing is hand-differentiated. Three kinds of parts:
 """
 
 import abc
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -258,11 +259,29 @@ class AbstractHessian(eqx.Module):
         """The grid the particles are laid out on (a grid interaction's `shape`), or `None`."""
         return None
 
+    def step_mv(self, alpha, beta) -> Callable[[Array], Array]:
+        r"""$p \mapsto \alpha\,$damping $p + \beta\,$stiffness $p$ `(N, d) -> (N, d)`: the
+        products of an implicit step's matrix, for many `p` with one `alpha`, `beta` (the
+        pair and grid parts sum their blocks once and make one pass over the pairs)."""
+        return lambda p: alpha * self.damping_mv(p) + beta * self.stiffness_mv(p)
+
 
 def _combined(alpha, damping, beta, stiffness):
     """`α damping + β stiffness` as dense blocks `(..., d, d)`."""
     out = beta * stiffness.dense()
     return out if damping is None else out + alpha * damping.dense()
+
+
+def _summed(alpha, damping, beta, stiffness) -> _Blocks:
+    """`α damping + β stiffness` as blocks: radial where both are (`stiffness_blocks` and
+    `damping_blocks` take their direction from the same separations, so one `u` serves), else
+    dense."""
+    if damping is None and isinstance(stiffness, _RadialBlocks):
+        return _RadialBlocks(stiffness.u, beta * stiffness.along, beta * stiffness.across)
+    if isinstance(stiffness, _RadialBlocks) and isinstance(damping, _RadialBlocks):
+        return _RadialBlocks(stiffness.u, beta * stiffness.along + alpha * damping.along,
+                             beta * stiffness.across + alpha * damping.across)
+    return _DenseBlocks(_combined(alpha, damping, beta, stiffness))
 
 
 class PairHessian(AbstractHessian):
@@ -302,6 +321,10 @@ class PairHessian(AbstractHessian):
     def damping_diagonal(self):
         return None if self.damping is None else self._both_ends(self.damping.diagonal())
 
+    def step_mv(self, alpha, beta):
+        blocks = _summed(alpha, self.damping, beta, self.stiffness)
+        return lambda p: self._apply(blocks, p)
+
     def pair_blocks(self, alpha, beta):
         return [(self.g.pairs[:, 0], self.g.pairs[:, 1], _combined(alpha, self.damping, beta, self.stiffness))]
 
@@ -334,6 +357,11 @@ class GridHessian(AbstractHessian):
 
     def damping_mv(self, p):
         return jnp.zeros_like(p) if self.damping is None else self._apply(self.damping, p)
+
+    def step_mv(self, alpha, beta):
+        damping = (None,) * len(self.stiffness) if self.damping is None else self.damping
+        blocks = tuple(_summed(alpha, d, beta, k) for d, k in zip(damping, self.stiffness))
+        return lambda p: self._apply(blocks, p)
 
     def _both_ends(self, blocks):
         F = jnp.zeros((self.d, *self.g.shape), blocks[0].diagonal().dtype)
@@ -391,6 +419,11 @@ class Linearisation(eqx.Module):
 
     def damping_mv(self, p):
         return sum((h.damping_mv(p) for h in self.parts), jnp.zeros_like(p))
+
+    def step_mv(self, alpha, beta):
+        """Every part's `AbstractHessian.step_mv`, summed."""
+        products = [h.step_mv(alpha, beta) for h in self.parts]
+        return lambda p: sum((f(p) for f in products), jnp.zeros_like(p))
 
     def pair_blocks(self, alpha, beta):
         """Every part's `AbstractHessian.pair_blocks`, together."""

@@ -85,9 +85,42 @@ class _AnisotropicDamped(_Anisotropic):
         return self.k * (0.125 * jnp.sum(l_dot * l_dot, axis=-1) ** 2 + 0.5 * jnp.sum(l_dot * l, axis=-1) ** 2)
 
 
+class _AnisotropicStill(_Anisotropic):
+    """`_Anisotropic`, declared velocity-independent: its linearisation has no damping blocks."""
+
+    @property
+    def velocity_dependent(self):
+        return False
+
+
 def _without_tables(springs):
     """The same springs without their incidence tables: the segment-sum path."""
     return eqx.tree_at(lambda s: s.incidence, springs, None, is_leaf=lambda v: v is None)
+
+
+@pytest.mark.parametrize("kind", ["grid", "springs", "springs-no-tables", "anisotropic", "no-damping"])
+def test_the_step_matrix_product_is_one_pass_of_the_summed_blocks(x64, kind):
+    # The implicit step's matrix products α D p + β K p (`Linearisation.step_mv`) sum each
+    # pair's blocks once and make one pass: equal to the two products, for radial blocks on the
+    # grid and pair paths, and for dense (non-radial) blocks with and without a dissipation.
+    rng = np.random.default_rng(4)
+    if kind == "grid":
+        p, system = jp.scenes.cloth(4, 3, stiffness=300.0, damping=0.7, bend=True, drag=0.1, layout="grid")
+    elif kind in ("anisotropic", "no-damping"):
+        p, _ = jp.scenes.rope(n=5)
+        pairs, k = jnp.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 2]]), jnp.asarray(40.0)
+        system = jp.System([(_AnisotropicDamped if kind == "anisotropic" else _AnisotropicStill)(pairs, k)])
+    else:
+        p, base = jp.scenes.cloth(4, 3, stiffness=300.0, damping=0.7, bend=True)
+        springs = _without_tables(base.forces[1]) if kind == "springs-no-tables" else base.forces[1]
+        system = jp.System([base.forces[0], springs])
+    x = p.x + 0.05 * jnp.asarray(rng.normal(size=p.x.shape))
+    v, z = (jnp.asarray(rng.normal(size=p.x.shape)) for _ in range(2))
+    lin = system.prepare(jp.ImplicitEuler()).linearise(x, v, p.m, 0.0)
+    alpha, beta = 0.3, 0.02
+    two = alpha * lin.damping_mv(z) + beta * lin.stiffness_mv(z)
+    assert (lin.parts[0].damping is None) == (kind == "no-damping")
+    np.testing.assert_allclose(lin.step_mv(alpha, beta)(z), two, rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("kind", ["grid", "springs", "springs-no-tables", "anisotropic"])
@@ -121,7 +154,8 @@ def test_linearisation_reverse_rules_equal_forward_derivatives_of_the_plain_bloc
     def products(field_of):
         def f(th, x, v):
             lin = field_of(build(th)).linearise(x, v, p.m, 0.0)
-            out = jnp.sin(lin.stiffness_mv(z)) + jnp.cos(lin.damping_mv(z)) + lin.diagonal(0.3, 0.1, z)
+            out = (jnp.sin(lin.stiffness_mv(z)) + jnp.cos(lin.damping_mv(z)) + lin.diagonal(0.3, 0.1, z)
+                   + jnp.tanh(lin.step_mv(0.3, 0.1)(z)))
             return jnp.concatenate([out.ravel(), *[b.ravel() for *_, b in lin.grid_blocks(0.3, 0.1) + lin.pair_blocks(0.3, 0.1)]])
         return f
 

@@ -131,9 +131,11 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         theta = self.theta
         alpha, beta = theta * h, (theta * h) ** 2
 
+        step_mv = lin.step_mv(alpha, beta)  # (blocks summed once, outside the iterations)
+
         def matrix(z):  # on the free particles; the identity on the pinned ones
             zf = z * mask
-            az = mass * zf + alpha * lin.damping_mv(zf) + beta * lin.stiffness_mv(zf)
+            az = mass * zf + step_mv(zf)
             return az * mask + z * (1 - mask)
 
         # The Jacobi preconditioner 1/diagonal, scaled by max(diagonal) / (a lower bound of the
