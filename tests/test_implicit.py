@@ -426,6 +426,31 @@ def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64):
     _galerkin_check(system, p.m, jnp.asarray(mask), x, v, agg, rng)
 
 
+def test_reverse_only_two_level_solves_give_the_jacobi_gradient(x64, monkeypatch):
+    # Between MIN_TWO_LEVEL_REVERSE and MIN_TWO_LEVEL particles the forward solves use Jacobi's
+    # preconditioner and the reverse pass's transposed solves the two-level one (a Cholesky
+    # factor in the gradient's program, none in the forward's): the gradient equals the one
+    # with Jacobi's throughout. (The thresholds lowered to this 10 x 10 cloth; a step budget of
+    # its own, so that no step compiled under the real thresholds is reused.)
+    from jaxparticles._solver import implicit
+    monkeypatch.setattr(implicit, "MIN_TWO_LEVEL_REVERSE", 100)
+    p, grid = _grid_cloth(10, 10, 1e4)
+    families = len(grid.forces[1].offsets)
+
+    def loss(k, two_level):
+        system = eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families)
+        solver = jp.ImplicitEuler(rtol=1e-12, atol=1e-12, two_level=two_level, max_cg_steps=997)
+        return jnp.sum(jp.simulate(system, p, t1=0.25, dt=1 / 60, solver=solver).x[-1, :, 2])
+
+    k = jnp.asarray(1e4)
+    grad = jax.grad(loss)
+    assert "cholesky" in str(jax.make_jaxpr(grad, static_argnums=1)(k, None))
+    assert "cholesky" not in str(jax.make_jaxpr(loss, static_argnums=1)(k, None))
+    assert "cholesky" not in str(jax.make_jaxpr(grad, static_argnums=1)(k, False))
+    np.testing.assert_allclose(jax.jit(grad, static_argnums=1)(k, None), jax.jit(grad, static_argnums=1)(k, False),
+                               rtol=1e-9)
+
+
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):
     # A stiff 10 x 10 grid cloth stepped with the two-level preconditioner (blocks of 2 x 2) and
     # with Jacobi's alone takes the same implicit steps, and the gradient through the two-level

@@ -57,6 +57,11 @@ from .base import AbstractPartitionedSolver, vector_field_of
 # assembly and factorisation each step cost more than they save; about a 32 x 32 cloth the
 # two balance (see the solvers guide).
 MIN_TWO_LEVEL = 2048
+# Particles from which the transposed solves of a reverse pass (`_one_solve`'s rule) use it by
+# default. Their right-hand sides are cotangents of losses, smooth across the cloth, which is
+# what Jacobi alone is slowest on; the coarse correction pays for itself there from smaller
+# grids than in the forward solves (see the solvers guide).
+MIN_TWO_LEVEL_REVERSE = 1024
 
 
 class AbstractImplicitSolver(AbstractPartitionedSolver):
@@ -119,9 +124,11 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         y1, result = _step(self, vector_field_of(terms, self), t0, t1, y0, args)
         return y1, None, dict(y0=y0, y1=y1), None, result
 
-    def _coarse(self, lin, m, mask, h, d):
-        """The two-level preconditioner's coarse correction, or `None` (Jacobi's alone)."""
-        use = self.two_level if self.two_level is not None else m.shape[0] >= MIN_TWO_LEVEL
+    def _coarse(self, lin, m, mask, h, d, reverse=False):
+        """The two-level preconditioner's coarse correction, or `None` (Jacobi's alone); with
+        `reverse`, for the transposed solves of a reverse pass."""
+        least = MIN_TWO_LEVEL_REVERSE if reverse else MIN_TWO_LEVEL
+        use = self.two_level if self.two_level is not None else m.shape[0] >= least
         return coarse_correction(lin, self.theta * h, (self.theta * h) ** 2, m, mask[:, 0], d) if use else None
 
     def _solver_of(self, lin, diagonal, coarse, mask, mass, h):
@@ -300,6 +307,8 @@ def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t):
     state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
     (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
     dv, failed, (diagonal, coarse) = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
+    if coarse is None:  # the reverse pass's own choice (`MIN_TWO_LEVEL_REVERSE`)
+        coarse = solver._coarse(lin, m, mask, h, v0.shape[1], reverse=True)
     return (dv, failed), (pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h)
 
 
@@ -352,7 +361,8 @@ class ImplicitEuler(AbstractImplicitSolver):
     - `two_level`: the two-level preconditioner (a coarse correction on blocks of the grid, see
         `jaxparticles._preconditioner`) for systems whose particles a grid interaction lays
         out: `True` always, `False` never (Jacobi's alone), `None` (default) from 2048
-        particles on, where it pays for its set-up each step.
+        particles on, where it pays for its set-up each step, and in the transposed solves of
+        a reverse pass (one solve a step) from 1024 on.
     - `newton`: iterate to the exact implicit step. Default `False`.
     - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$
         and on the Jacobi-scaled residual. Defaults `sqrt(eps)`, and `1e-3 sqrt(eps)` m/s or 10x
