@@ -27,15 +27,15 @@ succeeds, once its residual is within the rounding of its own arithmetic:
 
 $$\|r\| \le c\,\varepsilon\,\big(\|b\| + \|A\|\,\|y\|\big)$$
 
-in `norm`, with $c$ = `rounding` (default 10). Then $y$ solves exactly a system within a relative $c\,\varepsilon$ of $A$ and $b$
-(its normwise backward error; Rigal & Gaches, *On the compatibility of a given solution with
-the data of a linear system*, J. ACM 14, 1967; Arioli, Duff & Ruiz, *Stopping criteria for
-iterative solvers*, SIAM J. Matrix Anal. Appl. 13, 1992), which is as much as the precision
-can give: a residual computed in it carries errors of about $\varepsilon\,|A|\,|y|$ itself.
-Where $\kappa(A)\,\varepsilon$ exceeds `rtol`, as for stiff float32 cloth whose solution is
-large on soft modes, the relative test above cannot be met at all and the iterations would
-stagnate at that floor until `max_steps`. An underestimate of $\|A\|$ (the largest diagonal
-entry) only lowers the floor. A breakdown ($p \cdot A p$ not
+in `norm`, with $c$ = `rounding` (default 10). Then $y$ solves exactly a system within a
+relative $c\,\varepsilon$ of $A$ and $b$ (its normwise backward error; Rigal & Gaches, *On the
+compatibility of a given solution with the data of a linear system*, J. ACM 14, 1967; Arioli,
+Duff & Ruiz, *Stopping criteria for iterative solvers*, SIAM J. Matrix Anal. Appl. 13, 1992),
+which is as much as the precision can give: a residual computed in it carries errors of about
+$\varepsilon\,|A|\,|y|$ itself. Where $\kappa(A)\,\varepsilon$ exceeds `rtol`, as for stiff
+float32 cloth whose solution is large on soft modes, the relative test above cannot be met at
+all and the iterations would stagnate at that floor until `max_steps`. An underestimate of
+$\|A\|$ (the largest diagonal entry) only lowers the floor. A breakdown ($p \cdot A p$ not
 positive beyond rounding, so $A$ or $P$ is not positive definite, or $r \cdot P r = 0$ at a
 residual that is not small) stops the iterations and is reported (`lineax.RESULTS.breakdown`),
 as is running out of steps
