@@ -80,7 +80,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     rtol: float | None = None
     atol: float | None = None
     max_cg_steps: int = 1000
-    two_level: bool | None = None  # None: on grids of at least MIN_TWO_LEVEL particles
+    two_level: bool | None = None  # None: from MIN_TWO_LEVEL (reverse solves: MIN_TWO_LEVEL_REVERSE)
     iterations: int | None = None  # None: the method's own default (`default_iterations`)
     newton: bool = False
     newton_rtol: float | None = None
