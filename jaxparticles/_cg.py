@@ -76,6 +76,12 @@ def _scaled_norm(norm, a, scale):
     return norm(jax.tree.map(lambda a, s: a / s, a, scale))
 
 
+def _norm_option(options):
+    """The `operator_norm` option, if given: the transposed and conjugate operators have the
+    same norm."""
+    return {"operator_norm": options["operator_norm"]} if "operator_norm" in options else {}
+
+
 class ConjugateGradient(lx.AbstractLinearSolver):
     """Preconditioned conjugate gradients for symmetric positive (semi-)definite operators,
     with the `preconditioner` option (a positive semi-definite `lineax.AbstractLinearOperator`;
@@ -189,13 +195,13 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         return jax.tree.map(lambda y: y * scale, y), result, {"num_steps": steps, "max_steps": self.max_steps}
 
     def transpose(self, state, options):
-        transposed = {k: v for k, v in options.items() if k == "operator_norm"}
+        transposed = _norm_option(options)
         if "preconditioner" in options:
             transposed["preconditioner"] = options["preconditioner"].transpose()
         return state.transpose(), transposed
 
     def conj(self, state, options):
-        conjugated = {k: v for k, v in options.items() if k == "operator_norm"}
+        conjugated = _norm_option(options)
         if "preconditioner" in options:
             conjugated["preconditioner"] = lx.conj(options["preconditioner"])
         return lx.conj(state), conjugated

@@ -153,8 +153,9 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # On a grid cloth (by default from MIN_TWO_LEVEL particles) the coarse correction of the
         # two-level preconditioner is added (`jaxparticles._preconditioner`): it removes the
         # smooth modes that Jacobi leaves.
+        largest = jnp.max(diagonal)  # (also a lower bound of the matrix's norm: see `options`)
         lower = jnp.min(jnp.where(mask > 0, mass, 1.0))
-        boost = jax.lax.stop_gradient(jnp.max(diagonal) / lower)
+        boost = jax.lax.stop_gradient(largest / lower)
         tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
         struct = jax.ShapeDtypeStruct(diagonal.shape, diagonal.dtype)
         operator = lx.FunctionLinearOperator(matrix, struct, tags=tags)
@@ -168,7 +169,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # The largest diagonal entry, a lower bound of the matrix's norm, for conjugate gradients'
         # rounding floor: a solve whose residual is down to the rounding of its own products
         # succeeds, where float32's precision cannot reach `rtol` (stiff cloth's soft modes).
-        options = {"preconditioner": preconditioner, "operator_norm": jnp.max(diagonal)}
+        options = {"preconditioner": preconditioner, "operator_norm": largest}
 
         def solve(rhs, throw=False):
             # (`ConjugateGradient` scales each right-hand side to a largest entry of 1, so that
@@ -307,8 +308,6 @@ def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t):
     state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
     (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
     dv, failed, (diagonal, coarse) = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
-    if coarse is None:  # the reverse pass's own choice (`MIN_TWO_LEVEL_REVERSE`)
-        coarse = solver._coarse(lin, m, mask, h, v0.shape[1], reverse=True)
     return (dv, failed), (pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h)
 
 
@@ -317,7 +316,10 @@ def _one_solve_bwd(solver, static, residuals, cotangents):
     c_dv, _ = cotangents
     theta = solver.theta
     # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
-    # pass has no result to report it in).
+    # pass has no result to report it in). Its preconditioner is the forward solve's, or, where
+    # that was Jacobi's alone, the reverse pass's own choice (`MIN_TWO_LEVEL_REVERSE`).
+    if coarse is None:
+        coarse = solver._coarse(lin, m, mask, h, v0.shape[1], reverse=True)
     solve = solver._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
     lam, _ = solve(c_dv * mask, throw=True)
 
