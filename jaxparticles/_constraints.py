@@ -168,26 +168,29 @@ def solver_for(solver, n: int, coordinates: int, dtype) -> lx.AbstractLinearSolv
 
     - up to `DENSE_LIMIT` constraints, a dense SVD (a least-squares, minimum-norm λ for
       redundant constraints);
-    - beyond, in float64, with more constraints than coordinates (then they are redundant and
-      `J W Jᵀ` singular), matrix-free least squares (LSMR) at eps^(3/4) = 1.8e-12 tolerances:
-      it gives the least-squares λ where the right-hand side is not in the range of
-      `J W Jᵀ`, on which conjugate gradients cannot converge;
+    - beyond, with more constraints than coordinates (then they are redundant and `J W Jᵀ`
+      singular), matrix-free least squares: LSMR on the factor `J W^½` (`_least_squares`). It
+      gives the least-squares, minimum-norm λ also where the right-hand side is not in the
+      range of `J W Jᵀ`, on which conjugate gradients cannot converge. Its tolerances are
+      eps^(3/4), at most 1e-6 (1.8e-12 in float64, 1e-6 in float32): LSMR stops at a residual
+      of `tol ‖B‖ ‖u‖`, which an ill-conditioned `B` carries into the accelerations (float32's
+      eps^(3/4) = 6.4e-6 leaves a braced plate's at 2e-3, 1e-6 at 2e-4);
     - else matrix-free conjugate gradients at sqrt(eps) relative tolerance. They converge on a
       singular system whose right-hand side is in its range (redundant constraints that can
-      all hold). LSMR works on `J W Jᵀ`'s square, whose condition number float32 cannot
-      carry: in float32 it can return a wrong λ as converged, where conjugate gradients
-      report the failure.
+      all hold).
 
     The iterative ones take at most `10 n` iterations. Conjugate gradients (the default or a
     `lineax.CG` passed) on one constraint object whose `J W Jᵀ` is banded within `BAND_LIMIT`
-    (a chain) are preconditioned by the band (`_band_preconditioner`)."""
+    (a chain) are preconditioned by the band (`_band_preconditioner`). A `lineax.LSMR` passed
+    is used as the default one is, on the factor."""
     if solver is not None:
         return solver
     if n <= DENSE_LIMIT:
         return lx.SVD()
     eps = float(np.finfo(dtype).eps)
-    if n > coordinates and np.dtype(dtype) == np.float64:
-        return lx.LSMR(rtol=eps**0.75, atol=eps**0.75, max_steps=10 * n)
+    if n > coordinates:
+        tol = min(eps**0.75, 1e-6)
+        return lx.LSMR(rtol=tol, atol=tol, max_steps=10 * n)
     return lx.CG(rtol=eps**0.5, atol=eps**0.5, max_steps=10 * n)
 
 
@@ -305,12 +308,14 @@ def _ldl(lower):
 
 def _solve(lin: _Linearised, x, w, rhs):
     """`(J W Jᵀ)⁻¹ rhs` with `J` linearised at positions `x` (a least-squares, minimum-norm
-    solution for redundant constraints with a dense solver)."""
+    solution for redundant constraints with a dense solver or LSMR)."""
     n = rhs.shape[0]
     tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
     if lin.matrix is not None:
         Jm = lin.matrix
         operator = lx.MatrixLinearOperator((Jm * jnp.repeat(w, x.shape[1])[None, :]) @ Jm.T, tags)
+    elif isinstance(lin.solver, lx.LSMR):
+        return _least_squares(lin.J, lin.JT, w, rhs, lin.solver, x)
     else:
         operator = lx.FunctionLinearOperator(lambda lam: lin.J(w[:, None] * lin.JT(lam)),
                                              jax.ShapeDtypeStruct((n,), x.dtype), tags)
@@ -318,6 +323,41 @@ def _solve(lin: _Linearised, x, w, rhs):
     if lin.band is not None:
         options["preconditioner"] = _band_preconditioner(operator.mv, n, lin.band, x.dtype)
     return _scaled_solve(operator, rhs, lin.solver, options)
+
+
+def _factor(apply, w, x):
+    r"""$W^{1/2}$ `(N, 1)` and the operator $B = A W^{1/2}$ of `apply` ($A$: `(N, d)` to
+    rows) for inverse masses `w` `(N,)`; $W^{1/2}$ is 0, and its derivative too, on pinned
+    particles."""
+    root = jnp.where(w > 0, jnp.sqrt(jnp.where(w > 0, w, 1.0)), 0.0)[:, None]
+    return root, lx.FunctionLinearOperator(lambda u: apply(root * u), jax.ShapeDtypeStruct(x.shape, x.dtype))
+
+
+def _least_squares(apply, apply_t, w, rhs, solver, x):
+    r"""The least-squares, minimum-norm $\lambda = (A W A^\top)^+ b$ for `rhs` $b$ (a pytree
+    shaped like `apply`'s output), with $A$ = `apply` (`(N, d)` to rows), $A^\top$ = `apply_t`
+    and `w` `(N,)` the inverse masses, by `solver` (LSMR) on the factor $B = A W^{1/2}$ and
+    its transpose: $u = B^+ b$, then $\lambda = (B^\top)^+ u$, since
+    $(B B^\top)^+ = (B^\top)^+ B^+$. Each has the condition number of $B$, the square root of
+    $A W A^\top$'s (LSMR on $A W A^\top$ itself would work on its square, which float32 cannot
+    carry), and each gives its least-squares solution where the right-hand side is outside the
+    range: redundant constraints that cannot all hold (a flat braced sheet moving out of its
+    plane) get the λ that meets their equations as nearly as they can be met."""
+    root, factor = _factor(apply, w, x)
+    u = _scaled_solve(factor, rhs, solver)
+    rows = jax.tree.map(lambda b: jax.ShapeDtypeStruct(jnp.shape(b), x.dtype), rhs)
+    return _scaled_solve(lx.FunctionLinearOperator(lambda lam: root * apply_t(lam), rows), u, solver)
+
+
+def _correction(apply, apply_t, w, rhs, solver, x, matrix_solve):
+    r"""$W A^\top \lambda$ `(N, d)` for $\lambda = (A W A^\top)^+ b$ (see `_least_squares`): the
+    motion the multipliers make. With LSMR it is $W^{1/2} B^+ b$, one solve on the factor
+    (the minimum-norm $B^+ b$ lies in the range of $B^\top = W^{1/2} A^\top$); else `w`
+    times `apply_t` of `matrix_solve(rhs)`, the multipliers of the solver's own solve."""
+    if isinstance(solver, lx.LSMR):
+        root, factor = _factor(apply, w, x)
+        return root * _scaled_solve(factor, rhs, solver)
+    return w[:, None] * apply_t(matrix_solve(rhs))
 
 
 def _scaled_solve(operator, rhs, solver, options=None):
@@ -367,11 +407,14 @@ def project(constraints, solver, x, v, w, iterations: int):
     $x \leftarrow x - W J^\top (J W J^\top)^{-1} C(x)$ (quadratically convergent from a
     step's small drift), then $v \leftarrow v - W J^\top (J W J^\top)^{-1} J v$ at the new
     positions. Pinned particles (`w = 0`) do not move. Differentiable (the steps are unrolled)."""
+    def correction(lin, x, rhs):
+        return _correction(lin.J, lin.JT, w, rhs, lin.solver, x, lambda b: _solve(lin, x, w, b))
+
     for _ in range(iterations):
         lin = _linearise(constraints, solver, x)
-        x = x - w[:, None] * lin.JT(_solve(lin, x, w, lin.c))
+        x = x - correction(lin, x, lin.c)
     lin = _linearise(constraints, solver, x)
-    return x, v - w[:, None] * lin.JT(_solve(lin, x, w, lin.J(v)))
+    return x, v - correction(lin, x, lin.J(v))
 
 
 def contact_impulse(constraints, solver, x, v, w, normals, active):
@@ -405,5 +448,6 @@ def contact_impulse(constraints, solver, x, v, w, normals, active):
     shape = (jax.ShapeDtypeStruct((n_c,), x.dtype), jax.ShapeDtypeStruct(active.shape, x.dtype))
     operator = lx.FunctionLinearOperator(matrix, shape, (lx.symmetric_tag, lx.positive_semidefinite_tag))
     rhs = (-lin.J(v), jnp.zeros_like(active))
-    mu, nu = _scaled_solve(operator, rhs, solver_for(solver, n_c + active.size, x.size, x.dtype))
-    return v + w[:, None] * apply_t(mu, nu)
+    solver = solver_for(solver, n_c + active.size, x.size, x.dtype)
+    return v + _correction(apply, lambda z: apply_t(*z), w, rhs, solver, x,
+                           lambda b: _scaled_solve(operator, b, solver))

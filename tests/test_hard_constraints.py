@@ -172,8 +172,8 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
 def test_a_braced_cloth_swings_as_a_rigid_plate_about_its_pin(x64):
     # An 8 x 8 cloth in the plane held by rigid rods along its edges and both diagonals of every
     # cell: 210 scalar constraints on 128 coordinates, so J W Jᵀ is singular and, beyond the
-    # 128 constraints solved densely, the default is matrix-free least squares (LSMR, float64;
-    # its tolerance 1.8e-12 gives the accelerations to about 1e-9). Pinned at one
+    # 128 constraints solved densely, the default is matrix-free least squares (LSMR on the
+    # factor J W^½). Pinned at one
     # corner, it is a rigid plate: a compound pendulum of moment of inertia I = Σ m r² about the
     # pin, whose angle ψ of the centre of mass from the downward vertical obeys
     # ψ'' = -(M g d / I) sin ψ (solved by scipy). At rest, every particle accelerates as
@@ -207,14 +207,110 @@ def test_a_braced_cloth_swings_as_a_rigid_plate_about_its_pin(x64):
     turn = ref.y[0] - psi0
     rotation = np.stack([np.stack([np.cos(turn), -np.sin(turn)], -1), np.stack([np.sin(turn), np.cos(turn)], -1)], -2)
     np.testing.assert_allclose(traj.x, np.einsum("tij,nj->tni", rotation, x), atol=1e-8)
-    # In float32 the default stays conjugate gradients (they converge on this singular but
-    # consistent system; LSMR would square its condition number): to 2e-3 of the largest.
+    # In float32 the default is the same least squares, on the factor J W^½ (whose condition
+    # number float32 carries): to 1e-3 of the largest.
     with jax.enable_x64(False):
         p32, system32 = jp.Particles(jnp.asarray(x, jnp.float32), m=m, pinned=[0]), build()
         accel32 = (system32.force(p32) + system32.constraint_force(p32)) / m
         assert accel32.dtype == jnp.float32
         expected = alpha0 * np.stack([-x[1:, 1], x[1:, 0]], axis=1)
-        assert np.max(np.abs(np.asarray(accel32[1:]) - expected)) < 2e-3 * np.max(np.abs(expected))
+        assert np.max(np.abs(np.asarray(accel32[1:]) - expected)) < 1e-3 * np.max(np.abs(expected))
+
+
+def _braced_sheet(side=8, a=0.05):
+    """A flat `side` x `side` sheet in the z = 0 plane of 3-d space, braced by rods along its
+    edges and both diagonals of every cell: its positions `(N, 3)` and rods `(M, 2)`, the
+    edge rods first."""
+    ij = np.stack(np.meshgrid(np.arange(side), np.arange(side), indexing="ij"), -1).reshape(-1, 2)
+    x = np.concatenate([ij * a, np.zeros((side * side, 1))], axis=1)
+    rods = np.array([(i * side + j, (i + di) * side + j + dj) for i in range(side) for j in range(side)
+                     for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if 0 <= i + di < side and 0 <= j + dj < side])
+    edge = np.isclose(np.linalg.norm(x[rods[:, 0]] - x[rods[:, 1]], axis=1), a)
+    return x, np.concatenate([rods[edge], rods[~edge]]), int(edge.sum())
+
+
+def _rod_multipliers(x, v, f, w, rods, lengths, ks, kd):
+    """The least-squares, minimum-norm multipliers of rigid rods and their force `(N, d)`,
+    assembled in numpy from the rods' closed forms: `J`'s row is `∓û` at the rod's ends,
+    `J̇ ẋ = (|v_ij|² - (û · v_ij)²) / |x_ij|`; solved by `numpy.linalg.lstsq`. Also the part
+    of the right-hand side that no multipliers can meet, relative to it."""
+    d = x[rods[:, 1]] - x[rods[:, 0]]
+    dist = np.linalg.norm(d, axis=1)
+    u = d / dist[:, None]
+    J = np.zeros((len(rods), x.size))
+    for k, (i, j) in enumerate(rods):
+        J[k, 3 * i:3 * i + 3], J[k, 3 * j:3 * j + 3] = -u[k], u[k]
+    vij = v[rods[:, 1]] - v[rods[:, 0]]
+    jdot_v = (np.sum(vij**2, 1) - np.sum(vij * u, 1) ** 2) / dist
+    W = np.repeat(w, 3)
+    b = -jdot_v - J @ (W * f.ravel()) - ks * (dist - lengths) - kd * (J @ v.ravel())
+    A = (J * W) @ J.T
+    lam = np.linalg.lstsq(A, b, rcond=1e-10)[0]
+    return lam, (J.T @ lam).reshape(x.shape), np.linalg.norm(A @ lam - b) / np.linalg.norm(b)
+
+
+def test_a_flat_braced_sheet_moving_out_of_its_plane_gets_least_squares_multipliers(x64):
+    # A flat braced 8 x 8 sheet in 3-d (210 rods on 192 coordinates: beyond the 128 solved
+    # densely, the default is LSMR on the factor J W^½), pinned at a corner, bending out of its
+    # plane. Every out-of-plane velocity keeps the lengths to first order, so the rods' J̇ ẋ
+    # cannot all be met: the right-hand side is outside the range of J W Jᵀ. The multipliers
+    # are the least-squares, minimum-norm ones, checked against numpy's lstsq on the rods'
+    # closed-form J, in float64 and float32; conjugate gradients fail there (reported as NaN).
+    x, rods, n_edge = _braced_sheet()
+    a, m = 0.05, 0.01
+    v = np.zeros_like(x)
+    v[:, 2] = 0.1 + 0.3 * ((x[:, 0] - 0.17) ** 2 + 0.5 * (x[:, 1] - 0.1) ** 2) / a
+    f = np.zeros_like(x)
+    f[:, 2] = -m * G
+    w = np.full(len(x), 1 / m)
+    w[0] = 0.0
+    lengths = np.linalg.norm(x[rods[:, 1]] - x[rods[:, 0]], axis=1)
+    ks, kd = 100.0, 20.0  # HardConstraint's default feedback gains
+    lam_ref, force_ref, unmet = _rod_multipliers(x, v, f, w, rods, lengths, ks, kd)
+    assert unmet > 0.1  # truly out of range: 16 % of the right-hand side cannot be met
+
+    def build(dtype, solver=None):
+        rod = lambda r, rows: jp.HardConstraint(jp.Distance(jnp.asarray(r, dtype)), jnp.asarray(rows))
+        system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -G], dtype))], constraint_solver=solver,
+                           constraints=[rod(a, rods[:n_edge]), rod(a * np.sqrt(2), rods[n_edge:])])
+        return system, jp.Particles(jnp.asarray(x, dtype), v=jnp.asarray(v, dtype), m=m, pinned=[0])
+
+    for dtype, tol in ((jnp.float64, 1e-10), (jnp.float32, 1e-4)):
+        with jax.enable_x64(dtype == jnp.float64):
+            system, p = build(dtype)
+            force, lam = system.constraint_force(p), jnp.concatenate(system.multipliers(p))
+            assert force.dtype == dtype
+            np.testing.assert_allclose(force, force_ref, atol=tol * np.max(np.abs(force_ref)))
+            np.testing.assert_allclose(lam, lam_ref, atol=tol * np.max(np.abs(lam_ref)))
+    system, p = build(jnp.float64, lx.CG(rtol=1e-8, atol=1e-8, max_steps=2000))
+    assert not np.any(np.isfinite(system.constraint_force(p)))
+
+    # Differentiable through both solves (lineax's rules for the pseudo-inverse): a weighted sum
+    # of the forces against central differences of the numpy reference, in the velocities'
+    # amplitude, the edge rods' length and the mass.
+    weights = np.random.default_rng(0).normal(size=x.shape)
+
+    def loss(q):
+        s, r, mass = q
+        system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -G]))], constraints=[
+            jp.HardConstraint(jp.Distance(r), jnp.asarray(rods[:n_edge])),
+            jp.HardConstraint(jp.Distance(a * np.sqrt(2)), jnp.asarray(rods[n_edge:]))])
+        p = jp.Particles(jnp.asarray(x), v=s * jnp.asarray(v), m=mass, pinned=[0])
+        return jnp.sum(system.constraint_force(p) * weights)
+
+    def reference(q):
+        s, r, mass = q
+        ww = np.where(w > 0, 1 / mass, 0.0)
+        fz = np.zeros_like(x)
+        fz[:, 2] = -mass * G
+        return np.sum(_rod_multipliers(x, s * v, fz, ww, rods, np.where(np.arange(len(rods)) < n_edge, r, lengths),
+                                       ks, kd)[1] * weights)
+
+    q = (1.0, a, m)
+    grads = jax.jit(jax.grad(loss))(tuple(jnp.asarray(c) for c in q))
+    for i, h in enumerate((1e-4, 1e-6, 1e-6)):
+        at = lambda t: reference(tuple(c + t * h if j == i else c for j, c in enumerate(q)))
+        np.testing.assert_allclose(grads[i], (at(1) - at(-1)) / (2 * h), rtol=1e-6)
 
 
 def _rigid_bounce(r, m, u, e):
@@ -269,6 +365,33 @@ def test_a_rigid_rod_bounces_off_the_floor_as_a_rigid_body(x64, e):
     # The length to 1 mm: the first-order step's drift on the turning rod and the low end put
     # back onto the floor at the impact (0.6 mm), pulled back by the feedback gains.
     assert abs(float(jnp.linalg.norm(traj.x[1, 1] - traj.x[1, 0])) - L) < 1e-3
+
+
+def test_a_braced_plate_bounces_as_a_rigid_body_and_stays_projected(x64):
+    # The braced 8 x 8 plate in 2-d (210 rods on 128 coordinates; with the floor's 64 contact
+    # rows, the impulses are solved by least squares on the factor, its one solve for the
+    # motion): tilted by 30 degrees, falling without rotating onto the floor, its corner 0
+    # hits first and it bounces as the rigid body it is (Newton's impact law, `_rigid_bounce`).
+    x, rods, n_edge = _braced_sheet()
+    a, u, h, e, m, theta = 0.05, 1.0, 1e-3, 0.5, 0.01, np.pi / 6
+    turn = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    x = x[:, :2] @ turn.T + np.array([0.0, 0.4 * u * h])
+    constraints = [jp.HardConstraint(jp.Distance(a), jnp.asarray(rods[:n_edge])),
+                   jp.HardConstraint(jp.Distance(a * np.sqrt(2)), jnp.asarray(rods[n_edge:]))]
+    floor = jp.Plane(jnp.zeros(2), jnp.array([0.0, 1.0]), restitution=e)
+    p = jp.Particles(jnp.asarray(x), jnp.broadcast_to(jnp.array([0.0, -u]), x.shape), m=m)
+    traj = jp.simulate(jp.System([], colliders=[floor], constraints=constraints), p, t1=h, dt=h,
+                       contact=jp.HardContact(), saveat=jnp.array([h]))
+    expected = _rigid_bounce(np.asarray(traj.x[0]), np.full(len(x), m), u, e)[3]
+    np.testing.assert_allclose(traj.v[0], expected, atol=1e-8)
+    # Pinned at corner 0 and swinging under gravity with each step projected (Gauss-Newton steps
+    # on the factor): every rod keeps its length to 1e-12 m over 0.1 s of symplectic Euler.
+    lengths = np.linalg.norm(x[rods[:, 1]] - x[rods[:, 0]], axis=1)
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=constraints)
+    traj = jp.simulate(system, jp.Particles(jnp.asarray(x), m=m, pinned=[0]), t1=0.1, dt=1e-3,
+                       solver=jp.ProjectedSolver(jp.SymplecticEuler()), saveat=jnp.array([0.05, 0.1]))
+    drift = np.linalg.norm(np.asarray(traj.x)[:, rods[:, 1]] - np.asarray(traj.x)[:, rods[:, 0]], axis=-1) - lengths
+    assert np.max(np.abs(drift)) < 1e-12
 
 
 def test_a_rigid_rod_bounces_as_a_rigid_body_with_exact_impacts(x64):
