@@ -163,35 +163,35 @@ def _stacked(constraints, x, shapes=None):
     return jnp.concatenate([jnp.ravel(c) for c in values])
 
 
-def solver_for(solver, n: int, coordinates: int, dtype) -> lx.AbstractLinearSolver:
-    """`solver`, or by default for `n` scalar constraints on `coordinates` = `N d` positions:
+def solver_for(solver, n: int, dtype, chain: bool = False) -> lx.AbstractLinearSolver:
+    """`solver`, or by default for `n` scalar constraints:
 
     - up to `DENSE_LIMIT` constraints, a dense SVD (a least-squares, minimum-norm λ for
       redundant constraints);
-    - beyond, with more constraints than coordinates (then they are redundant and `J W Jᵀ`
-      singular), matrix-free least squares: LSMR on the factor `J W^½` (`_least_squares`). It
-      gives the least-squares, minimum-norm λ also where the right-hand side is not in the
-      range of `J W Jᵀ`, on which conjugate gradients cannot converge. Its tolerances are
-      eps^(3/4), at most 1e-6 (1.8e-12 in float64, 1e-6 in float32): LSMR stops at a residual
-      of `tol ‖B‖ ‖u‖`, which an ill-conditioned `B` carries into the accelerations (float32's
-      eps^(3/4) = 6.4e-6 leaves a braced plate's at 2e-3, 1e-6 at 2e-4);
-    - else matrix-free conjugate gradients at sqrt(eps) relative tolerance. They converge on a
-      singular system whose right-hand side is in its range (redundant constraints that can
-      all hold).
+    - beyond, for one constraint object that is a `chain` (`J W Jᵀ` banded within
+      `BAND_LIMIT`: a rope), conjugate gradients at sqrt(eps) relative tolerance,
+      preconditioned by the band (`_band_preconditioner`), which makes its solve a few
+      iterations (a rope is never redundant; redundant banded sets whose equations cannot all
+      hold fail under it, reported);
+    - else matrix-free least squares: LSMR on the factor `J W^½` (`_least_squares`). It
+      gives the least-squares, minimum-norm λ also for redundant constraints whose
+      right-hand side is not in the range of `J W Jᵀ` (a flat braced or triangulated sheet
+      bending out of its plane), where conjugate gradients cannot converge. Its tolerances
+      are eps^(3/4), at most 1e-6 (1.8e-12 in float64, 1e-6 in float32): LSMR stops at a
+      residual of `tol ‖B‖ ‖u‖`, which an ill-conditioned `B` carries into the accelerations
+      (float32's eps^(3/4) = 6.4e-6 leaves a braced plate's at 2e-3, 1e-6 at 2e-4).
 
-    The iterative ones take at most `10 n` iterations. Conjugate gradients (the default or a
-    `lineax.CG` passed) on one constraint object whose `J W Jᵀ` is banded within `BAND_LIMIT`
-    (a chain) are preconditioned by the band (`_band_preconditioner`). A `lineax.LSMR` passed
-    is used as the default one is, on the factor."""
+    The iterative ones take at most `10 n` iterations. A `lineax.CG` passed is preconditioned
+    by the band where there is one; a `lineax.LSMR` passed is used on the factor."""
     if solver is not None:
         return solver
     if n <= DENSE_LIMIT:
         return lx.SVD()
     eps = float(np.finfo(dtype).eps)
-    if n > coordinates:
-        tol = min(eps**0.75, 1e-6)
-        return lx.LSMR(rtol=tol, atol=tol, max_steps=10 * n)
-    return lx.CG(rtol=eps**0.5, atol=eps**0.5, max_steps=10 * n)
+    if chain:
+        return lx.CG(rtol=eps**0.5, atol=eps**0.5, max_steps=10 * n)
+    tol = min(eps**0.75, 1e-6)
+    return lx.LSMR(rtol=tol, atol=tol, max_steps=10 * n)
 
 
 _DENSE = (lx.SVD, lx.QR, lx.LU, lx.Cholesky)
@@ -218,13 +218,14 @@ def _linearise(constraints, solver, x) -> _Linearised:
     c, J = jax.linearize(lambda y: _stacked(constraints, y, shapes), x)
     transpose = jax.linear_transpose(J, x)
     JT = lambda lam: transpose(lam)[0]
-    solver = solver_for(solver, c.shape[0], x.size, x.dtype)
+    band = _bandwidth(constraints, shapes)
+    band = band if band is not None and band <= BAND_LIMIT else None
+    solver = solver_for(solver, c.shape[0], x.dtype, chain=band is not None)
     if isinstance(solver, _DENSE):
         Jm = jax.vmap(JT)(jnp.eye(c.shape[0], dtype=x.dtype)).reshape(c.shape[0], -1)  # row i is Jᵀ e_i
         return _Linearised(c, shapes, lambda u: Jm @ jnp.ravel(u), lambda lam: (Jm.T @ lam).reshape(x.shape),
                            solver, Jm)
-    band = _bandwidth(constraints, shapes) if isinstance(solver, lx.CG) else None
-    return _Linearised(c, shapes, J, JT, solver, None, band if band is not None and band <= BAND_LIMIT else None)
+    return _Linearised(c, shapes, J, JT, solver, None, band if isinstance(solver, lx.CG) else None)
 
 
 def _bandwidth(constraints, shapes) -> int | None:
@@ -448,6 +449,6 @@ def contact_impulse(constraints, solver, x, v, w, normals, active):
     shape = (jax.ShapeDtypeStruct((n_c,), x.dtype), jax.ShapeDtypeStruct(active.shape, x.dtype))
     operator = lx.FunctionLinearOperator(matrix, shape, (lx.symmetric_tag, lx.positive_semidefinite_tag))
     rhs = (-lin.J(v), jnp.zeros_like(active))
-    solver = solver_for(solver, n_c + active.size, x.size, x.dtype)
+    solver = solver_for(solver, n_c + active.size, x.dtype)
     return v + _correction(apply, lambda z: apply_t(*z), w, rhs, solver, x,
                            lambda b: _scaled_solve(operator, b, solver))

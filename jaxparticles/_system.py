@@ -183,12 +183,11 @@ class System(eqx.Module):
     - `constraint_solver`: the lineax solver of the multipliers' system $J W J^\top \lambda = b$.
         Default `None`: `lineax.SVD()` (dense; a least-squares, minimum-norm $\lambda$ for
         redundant constraints) up to 128 scalar constraints; beyond them matrix-free:
-        with more scalar constraints than coordinates `N d` (then redundant), `lineax.LSMR`
-        (eps^(3/4) tolerances, at most 1e-6) on the factor $J W^{1/2}$: the least-squares,
-        minimum-norm $\lambda$, also where the constraints cannot all hold; else `lineax.CG` at sqrt(eps)
-        relative tolerance, preconditioned by `J W Jᵀ`'s own band where one constraint object
-        is a chain (rows that share particles at most 8 apart, as a rope's links). A
-        `lineax.LSMR` passed is used on the factor too.
+        `lineax.CG` at sqrt(eps) relative tolerance, preconditioned by `J W Jᵀ`'s own band,
+        for one constraint object that is a chain (rows that share particles at most 8 apart,
+        as a rope's links); else `lineax.LSMR` (eps^(3/4) tolerances, at most 1e-6) on the
+        factor $J W^{1/2}$: the least-squares, minimum-norm $\lambda$, also for redundant
+        constraints that cannot all hold. A `lineax.LSMR` passed is used on the factor too.
 
     A `System` is a pytree: its float fields (stiffness, damping, g, …) are leaves that
     `jax.grad`, `jax.vmap` and optimisers see; index arrays ride along as integer leaves.
