@@ -11,9 +11,9 @@ and the constraint force $\hat Q = J^\top \lambda$ added to the applied forces $
 $\ddot C = -k_s C - k_d \dot C$: $C = 0$ is held, and drift from it decays. Everything comes from
 $C$ by automatic differentiation: $C$ is linearised once per evaluation (`jax.linearize`), and
 $J v$, $J^\top \lambda$ (`jax.linear_transpose`) and, for a few constraints, the dense $J$ (its
-rows $J^\top e_i$) all reuse that one linearisation, so $J W J^\top$ is applied matrix-free or
-formed densely; $\dot J \dot x$ is the second directional derivative of $C$ along $\dot x$
-(nested `jax.jvp`).
+rows $J^\top e_i$) all reuse that one linearisation, so $J W J^\top$ is applied matrix-free,
+formed densely, or solved by least squares on its factor $J W^{1/2}$; $\dot J \dot x$ is the
+second directional derivative of $C$ along $\dot x$ (nested `jax.jvp`).
 """
 
 from collections.abc import Callable
