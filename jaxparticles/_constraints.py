@@ -371,15 +371,30 @@ def _scaled_solve(operator, rhs, solver, options=None):
     return jax.tree.map(lambda a: jnp.where(ok, a, jnp.nan), sol.value)
 
 
-def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
+def _rhs(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
+    """The multipliers' right-hand side `-J̇ ẋ - J W Q - ks C - kd Ċ` `(n_c,)`, and the
+    linearisation it was made with."""
     C = lambda y: _stacked(constraints, y)
     lin = _linearise(constraints, solver, x)
     c_dot = lin.J(v)
     jdot_v = jax.jvp(lambda y: jax.jvp(C, (y,), (v,))[1], (x,), (v,))[1]  # d/dt (J) v, along v
     gains = [h._gains(shape, x.dtype) for h, shape in zip(constraints, lin.shapes)]
     ks, kd = (jnp.concatenate(g) for g in zip(*gains))
-    b = -jdot_v - lin.J(w[:, None] * f) - ks * lin.c - kd * c_dot
+    return -jdot_v - lin.J(w[:, None] * f) - ks * lin.c - kd * c_dot, lin
+
+
+def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
+    b, lin = _rhs(constraints, solver, x, v, f, w)
     return _solve(lin, x, w, b), lin
+
+
+def constraint_acceleration(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
+    r"""$W \hat Q = W J^\top \lambda$ (m/s²) `(N, d)`, zero on pinned particles: the motion of
+    the constraint force, all a vector field needs of it (one solve where `constraint_force`
+    takes two with least squares on the factor; see `_correction`). Arguments as for
+    `multipliers`."""
+    b, lin = _rhs(constraints, solver, x, v, f, w)
+    return _correction(lin.J, lin.JT, w, b, lin.solver, x, lambda rhs: _solve(lin, x, w, rhs))
 
 
 def multipliers(constraints, solver, x, v, f, w) -> tuple[Array, ...]:

@@ -98,6 +98,15 @@ def _total_force(field, x, v, m, free, t):
 
 
 @eqx.filter_jit
+def _acceleration(field, x, v, m, free, t):
+    w = jnp.asarray(free, x.dtype) / m
+    f = field.force(x, v, m, t)
+    if not field.constraints:
+        return f * w[:, None]
+    return f * w[:, None] + _constraints.constraint_acceleration(field.constraints, field.constraint_solver, x, v, f, w)
+
+
+@eqx.filter_jit
 def _multipliers(field, x, v, m, free, t):
     if not field.constraints:
         return ()
@@ -152,7 +161,7 @@ class VectorField(eqx.Module):
     def acceleration(self, t, x, v, m, free) -> Float[Array, "N d"]:
         """`f/m` (m/s²) `(N, d)` of the applied and constraint forces, zero where `free` `(N,)`
         is 0."""
-        return self.total_force(x, v, m, free, t) * (free / m)[:, None]
+        return _acceleration(self, x, v, m, free, t)
 
     def __call__(self, t, y, args):
         x, v = y

@@ -282,6 +282,10 @@ def test_a_flat_braced_sheet_moving_out_of_its_plane_gets_least_squares_multipli
             assert force.dtype == dtype
             np.testing.assert_allclose(force, force_ref, atol=tol * np.max(np.abs(force_ref)))
             np.testing.assert_allclose(lam, lam_ref, atol=tol * np.max(np.abs(lam_ref)))
+            # The vector field's accelerations take the first solve alone: W (Q + Q̂).
+            accel_ref = w[:, None] * (f + force_ref)
+            accel = system.acceleration(0.0, p.x, p.v, p.m, p.free)
+            np.testing.assert_allclose(accel, accel_ref, atol=tol * np.max(np.abs(accel_ref)))
     system, p = build(jnp.float64, lx.CG(rtol=1e-8, atol=1e-8, max_steps=2000))
     assert not np.any(np.isfinite(system.constraint_force(p)))
 
