@@ -326,12 +326,14 @@ def _solve(lin: _Linearised, x, w, rhs):
     return _scaled_solve(operator, rhs, lin.solver, options)
 
 
-def _factor(apply, w, x):
-    r"""$W^{1/2}$ `(N, 1)` and the operator $B = A W^{1/2}$ of `apply` ($A$: `(N, d)` to
-    rows) for inverse masses `w` `(N,)`; $W^{1/2}$ is 0, and its derivative too, on pinned
-    particles."""
+def _on_factor(apply, w, rhs, solver, x):
+    r"""$W^{1/2}$ `(N, 1)` and $u = B^+ b$ `(N, d)` for `rhs` $b$, by `solver` (LSMR) on the
+    factor $B = A W^{1/2}$ of `apply` ($A$: `(N, d)` to rows) and inverse masses `w` `(N,)`:
+    the least-squares, minimum-norm $u$, which lies in the range of $B^\top = W^{1/2} A^\top$.
+    $W^{1/2}$ is 0, and its derivative too, on pinned particles."""
     root = jnp.where(w > 0, jnp.sqrt(jnp.where(w > 0, w, 1.0)), 0.0)[:, None]
-    return root, lx.FunctionLinearOperator(lambda u: apply(root * u), jax.ShapeDtypeStruct(x.shape, x.dtype))
+    factor = lx.FunctionLinearOperator(lambda u: apply(root * u), jax.ShapeDtypeStruct(x.shape, x.dtype))
+    return root, _scaled_solve(factor, rhs, solver)
 
 
 def _least_squares(apply, apply_t, w, rhs, solver, x):
@@ -344,20 +346,19 @@ def _least_squares(apply, apply_t, w, rhs, solver, x):
     carry), and each gives its least-squares solution where the right-hand side is outside the
     range: redundant constraints that cannot all hold (a flat braced sheet moving out of its
     plane) get the λ that meets their equations as nearly as they can be met."""
-    root, factor = _factor(apply, w, x)
-    u = _scaled_solve(factor, rhs, solver)
+    root, u = _on_factor(apply, w, rhs, solver, x)
     rows = jax.tree.map(lambda b: jax.ShapeDtypeStruct(jnp.shape(b), x.dtype), rhs)
     return _scaled_solve(lx.FunctionLinearOperator(lambda lam: root * apply_t(lam), rows), u, solver)
 
 
 def _correction(apply, apply_t, w, rhs, solver, x, matrix_solve):
     r"""$W A^\top \lambda$ `(N, d)` for $\lambda = (A W A^\top)^+ b$ (see `_least_squares`): the
-    motion the multipliers make. With LSMR it is $W^{1/2} B^+ b$, one solve on the factor
-    (the minimum-norm $B^+ b$ lies in the range of $B^\top = W^{1/2} A^\top$); else `w`
-    times `apply_t` of `matrix_solve(rhs)`, the multipliers of the solver's own solve."""
+    motion the multipliers make. With LSMR it is $W^{1/2} B^+ b$, the first solve on the
+    factor alone (`_on_factor`); else `w` times `apply_t` of `matrix_solve(rhs)`, the
+    multipliers of the solver's own solve."""
     if isinstance(solver, lx.LSMR):
-        root, factor = _factor(apply, w, x)
-        return root * _scaled_solve(factor, rhs, solver)
+        root, u = _on_factor(apply, w, rhs, solver, x)
+        return root * u
     return w[:, None] * apply_t(matrix_solve(rhs))
 
 

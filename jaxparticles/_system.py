@@ -75,9 +75,14 @@ def _force(field, x, v, m, t):
     return field.force(x, v, m, t)
 
 
+def _inverse_masses(x, m, free):
+    """`W`'s diagonal `(N,)` (1/kg): `1/m` on free particles, 0 on pinned ones."""
+    return jnp.asarray(free, x.dtype) / m
+
+
 def _constraints_on(field, x, v, m, free, f):
     """The hard constraints' force `(N, d)` (N) against the applied forces `f`."""
-    w = jnp.asarray(free, x.dtype) / m
+    w = _inverse_masses(x, m, free)
     return _constraints.constraint_force(field.constraints, field.constraint_solver, x, v, f, w)
 
 
@@ -99,7 +104,7 @@ def _total_force(field, x, v, m, free, t):
 
 @eqx.filter_jit
 def _acceleration(field, x, v, m, free, t):
-    w = jnp.asarray(free, x.dtype) / m
+    w = _inverse_masses(x, m, free)
     f = field.force(x, v, m, t)
     if not field.constraints:
         return f * w[:, None]
@@ -110,7 +115,7 @@ def _acceleration(field, x, v, m, free, t):
 def _multipliers(field, x, v, m, free, t):
     if not field.constraints:
         return ()
-    w = jnp.asarray(free, x.dtype) / m
+    w = _inverse_masses(x, m, free)
     return _constraints.multipliers(field.constraints, field.constraint_solver, x, v, field.force(x, v, m, t), w)
 
 

@@ -169,27 +169,32 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     np.testing.assert_allclose(final(r)[1], (final(r + 1e-6)[0] - final(r - 1e-6)[0]) / 2e-6, rtol=1e-6)
 
 
+def _braced_sheet(side=8, a=0.05):
+    """A flat `side` x `side` sheet in the z = 0 plane of 3-d space, braced by rods along its
+    edges and both diagonals of every cell: its positions `(N, 3)` and rods `(M, 2)`, the
+    edge rods first."""
+    ij = np.stack(np.meshgrid(np.arange(side), np.arange(side), indexing="ij"), -1).reshape(-1, 2)
+    x = np.concatenate([ij * a, np.zeros((side * side, 1))], axis=1)
+    rods = np.array([(i * side + j, (i + di) * side + j + dj) for i in range(side) for j in range(side)
+                     for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if 0 <= i + di < side and 0 <= j + dj < side])
+    edge = np.isclose(np.linalg.norm(x[rods[:, 0]] - x[rods[:, 1]], axis=1), a)
+    return x, np.concatenate([rods[edge], rods[~edge]]), int(edge.sum())
+
+
 def test_a_braced_cloth_swings_as_a_rigid_plate_about_its_pin(x64):
     # An 8 x 8 cloth in the plane held by rigid rods along its edges and both diagonals of every
     # cell: 210 scalar constraints on 128 coordinates, so J W Jᵀ is singular and, beyond the
     # 128 constraints solved densely, the default is matrix-free least squares (LSMR on the
-    # factor J W^½). Pinned at one
-    # corner, it is a rigid plate: a compound pendulum of moment of inertia I = Σ m r² about the
-    # pin, whose angle ψ of the centre of mass from the downward vertical obeys
-    # ψ'' = -(M g d / I) sin ψ (solved by scipy). At rest, every particle accelerates as
-    # a_i = ψ''(0) ẑ × r_i.
+    # factor J W^½). Pinned at one corner, it is a rigid plate: a compound pendulum of moment of
+    # inertia I = Σ m r² about the pin, whose angle ψ of the centre of mass from the downward
+    # vertical obeys ψ'' = -(M g d / I) sin ψ (solved by scipy). At rest, every particle
+    # accelerates as a_i = ψ''(0) ẑ × r_i.
     side, a = 8, 0.05
-    ij = np.stack(np.meshgrid(np.arange(side), np.arange(side), indexing="ij"), -1).reshape(-1, 2)
-    x = ij * a
-    index = lambda i, j: i * side + j
-    rods = [(index(i, j), index(i + di, j + dj)) for i in range(side) for j in range(side)
-            for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if 0 <= i + di < side and 0 <= j + dj < side]
-    rods = np.array(rods)
-    length = np.linalg.norm(x[rods[:, 0]] - x[rods[:, 1]], axis=1)
-    edge = np.isclose(length, a)
+    x, rods, n_edge = _braced_sheet(side, a)
+    x = x[:, :2]
     build = lambda: jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[
-        jp.HardConstraint(jp.Distance(a), jnp.asarray(rods[edge])),
-        jp.HardConstraint(jp.Distance(a * np.sqrt(2)), jnp.asarray(rods[~edge]))])
+        jp.HardConstraint(jp.Distance(a), jnp.asarray(rods[:n_edge])),
+        jp.HardConstraint(jp.Distance(a * np.sqrt(2)), jnp.asarray(rods[n_edge:]))])
     m = 0.01
     p = jp.Particles(jnp.asarray(x), m=m, pinned=[0])
     system = build()
@@ -215,18 +220,6 @@ def test_a_braced_cloth_swings_as_a_rigid_plate_about_its_pin(x64):
         assert accel32.dtype == jnp.float32
         expected = alpha0 * np.stack([-x[1:, 1], x[1:, 0]], axis=1)
         assert np.max(np.abs(np.asarray(accel32[1:]) - expected)) < 1e-3 * np.max(np.abs(expected))
-
-
-def _braced_sheet(side=8, a=0.05):
-    """A flat `side` x `side` sheet in the z = 0 plane of 3-d space, braced by rods along its
-    edges and both diagonals of every cell: its positions `(N, 3)` and rods `(M, 2)`, the
-    edge rods first."""
-    ij = np.stack(np.meshgrid(np.arange(side), np.arange(side), indexing="ij"), -1).reshape(-1, 2)
-    x = np.concatenate([ij * a, np.zeros((side * side, 1))], axis=1)
-    rods = np.array([(i * side + j, (i + di) * side + j + dj) for i in range(side) for j in range(side)
-                     for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if 0 <= i + di < side and 0 <= j + dj < side])
-    edge = np.isclose(np.linalg.norm(x[rods[:, 0]] - x[rods[:, 1]], axis=1), a)
-    return x, np.concatenate([rods[edge], rods[~edge]]), int(edge.sum())
 
 
 def _rod_multipliers(x, v, f, w, rods, lengths, ks, kd):
