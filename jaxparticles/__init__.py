@@ -63,7 +63,8 @@ from ._solver.projected import ProjectedSolver as ProjectedSolver
 from ._solver.symplectic_euler import SymplecticEuler as SymplecticEuler
 from ._solver.velocity_verlet import VelocityVerlet as VelocityVerlet
 from ._serialisation import load as load, save as save, saved_header as saved_header
-from ._system import System as System, VectorField as VectorField
+from ._system import System as System
+from ._vector_field import VectorField as VectorField
 from ._trajectory import Trajectory as Trajectory
 from . import numerics as numerics
 from . import scenes as scenes

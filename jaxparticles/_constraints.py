@@ -164,25 +164,11 @@ def _stacked(constraints, x, shapes=None):
 
 
 def solver_for(solver, n: int, dtype, chain: bool = False) -> lx.AbstractLinearSolver:
-    """`solver`, or by default for `n` scalar constraints:
-
-    - up to `DENSE_LIMIT` constraints, a dense SVD (a least-squares, minimum-norm λ for
-      redundant constraints);
-    - beyond, for one constraint object that is a `chain` (`J W Jᵀ` banded within
-      `BAND_LIMIT`: a rope), conjugate gradients at sqrt(eps) relative tolerance,
-      preconditioned by the band (`_band_preconditioner`), which makes its solve a few
-      iterations (a rope is never redundant; redundant banded sets whose equations cannot all
-      hold fail under it, reported);
-    - else matrix-free least squares: LSMR on the factor `J W^½` (`_least_squares`). It
-      gives the least-squares, minimum-norm λ also for redundant constraints whose
-      right-hand side is not in the range of `J W Jᵀ` (a flat braced or triangulated sheet
-      bending out of its plane), where conjugate gradients cannot converge. Its tolerances
-      are eps^(3/4), at most 1e-6 (1.8e-12 in float64, 1e-6 in float32): LSMR stops at a
-      residual of `tol ‖B‖ ‖u‖`, which an ill-conditioned `B` carries into the accelerations
-      (float32's eps^(3/4) = 6.4e-6 leaves a braced plate's at 2e-3, 1e-6 at 2e-4).
-
-    The iterative ones take at most `10 n` iterations. A `lineax.CG` passed is preconditioned
-    by the band where there is one; a `lineax.LSMR` passed is used on the factor."""
+    """`solver`, or the default multiplier solve for `n` scalar constraints in `dtype`, for one
+    constraint object that is a `chain` or not: the rule stated in [`jaxparticles.System`][]'s
+    docstring (the constraints guide gives the reasons and the figures behind its tolerances).
+    Iterative solves take at most `10 n` iterations. A `lineax.CG` is preconditioned by the band
+    where there is one; a `lineax.LSMR` is used on the factor `J W^½` (`_least_squares`)."""
     if solver is not None:
         return solver
     if n <= DENSE_LIMIT:
@@ -384,87 +370,102 @@ def _rhs(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
     return -jdot_v - lin.J(w[:, None] * f) - ks * lin.c - kd * c_dot, lin
 
 
-def _multipliers(constraints, solver, x, v, f, w) -> tuple[Array, _Linearised]:
-    b, lin = _rhs(constraints, solver, x, v, f, w)
-    return _solve(lin, x, w, b), lin
+def inverse_masses(m, free, dtype) -> Float[Array, " N"]:
+    """`W`'s diagonal `(N,)` (1/kg) in `dtype`: `1/m` on free particles (`free` 1), 0 on pinned
+    ones (`free` 0): a pinned particle has infinite mass. The one place it is computed."""
+    return jnp.asarray(free, dtype) / m
 
 
-def constraint_acceleration(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
-    r"""$W \hat Q = W J^\top \lambda$ (m/s²) `(N, d)`, zero on pinned particles: the motion of
-    the constraint force, all a vector field needs of it (one solve where `constraint_force`
-    takes two with least squares on the factor; see `_correction`). Arguments as for
-    `multipliers`."""
-    b, lin = _rhs(constraints, solver, x, v, f, w)
-    return _correction(lin.J, lin.JT, w, b, lin.solver, x, lambda rhs: _solve(lin, x, w, rhs))
+class ConstraintSet(eqx.Module):
+    r"""A system's hard constraints with the solve of their multipliers: every operation a solver
+    needs of them, on positions and velocities `(N, d)`, applied forces `f` `(N, d)` (N) and the
+    inverse masses `w` `(N,)` (1/kg, zero on pinned particles: `inverse_masses`).
 
+    **Fields:** `constraints`, the [`jaxparticles.HardConstraint`][]s (stacked into one $C$);
+    `solver`, the lineax solver of $J W J^\top \lambda = b$, or `None` for the default chosen
+    by `solver_for` (the one rule, stated there).
+    """
 
-def multipliers(constraints, solver, x, v, f, w) -> tuple[Array, ...]:
-    r"""The Lagrange multipliers $\lambda$ for positions `x`, velocities `v`, applied forces `f`
-    `(N, d)` (N) and inverse masses `w` `(N,)` (1/kg, zero on pinned particles), one array per
-    constraint object shaped like its `values`; see the module docstring. `solver`: a lineax
-    solver, or `None` for `solver_for`'s default."""
-    lam, lin = _multipliers(constraints, solver, x, v, f, w)
-    out, start = [], 0
-    for shape in lin.shapes:
-        size = int(np.prod(shape))
-        out.append(lam[start:start + size].reshape(shape))
-        start += size
-    return tuple(out)
+    constraints: tuple[HardConstraint, ...]
+    solver: object = eqx.field(static=True, default=None)
 
+    def _multipliers(self, x, v, f, w) -> tuple[Array, _Linearised]:
+        b, lin = _rhs(self.constraints, self.solver, x, v, f, w)
+        return _solve(lin, x, w, b), lin
 
-def constraint_force(constraints, solver, x, v, f, w) -> Float[Array, "N d"]:
-    r"""The constraint force $\hat Q = J^\top \lambda$ `(N, d)` (N); see `multipliers`."""
-    lam, lin = _multipliers(constraints, solver, x, v, f, w)
-    return lin.JT(lam)
+    def acceleration(self, x, v, f, w) -> Float[Array, "N d"]:
+        r"""$W \hat Q = W J^\top \lambda$ (m/s²) `(N, d)`, zero on pinned particles: the motion
+        of the constraint force, all a vector field needs of it (one solve where `force` takes
+        two with least squares on the factor; see `_correction`)."""
+        b, lin = _rhs(self.constraints, self.solver, x, v, f, w)
+        return _correction(lin.J, lin.JT, w, b, lin.solver, x, lambda rhs: _solve(lin, x, w, rhs))
 
+    def multipliers(self, x, v, f, w) -> tuple[Array, ...]:
+        r"""The Lagrange multipliers $\lambda$, one array per constraint object shaped like its
+        `values`; see the module docstring."""
+        lam, lin = self._multipliers(x, v, f, w)
+        out, start = [], 0
+        for shape in lin.shapes:
+            size = int(np.prod(shape))
+            out.append(lam[start:start + size].reshape(shape))
+            start += size
+        return tuple(out)
 
-def project(constraints, solver, x, v, w, iterations: int):
-    r"""Positions and velocities `(N, d)` moved back onto $C = 0$ and $\dot C = 0$ along the
-    mass-weighted normal: `iterations` Gauss–Newton steps
-    $x \leftarrow x - W J^\top (J W J^\top)^{-1} C(x)$ (quadratically convergent from a
-    step's small drift), then $v \leftarrow v - W J^\top (J W J^\top)^{-1} J v$ at the new
-    positions. Pinned particles (`w = 0`) do not move. Differentiable (the steps are unrolled)."""
-    def correction(lin, x, rhs):
-        return _correction(lin.J, lin.JT, w, rhs, lin.solver, x, lambda b: _solve(lin, x, w, b))
+    def force(self, x, v, f, w) -> Float[Array, "N d"]:
+        r"""The constraint force $\hat Q = J^\top \lambda$ `(N, d)` (N)."""
+        lam, lin = self._multipliers(x, v, f, w)
+        return lin.JT(lam)
 
-    for _ in range(iterations):
-        lin = _linearise(constraints, solver, x)
-        x = x - correction(lin, x, lin.c)
-    lin = _linearise(constraints, solver, x)
-    return x, v - correction(lin, x, lin.J(v))
+    def project(self, x, v, w, iterations: int):
+        r"""Positions and velocities `(N, d)` moved back onto $C = 0$ and $\dot C = 0$ along the
+        mass-weighted normal: `iterations` Gauss–Newton steps
+        $x \leftarrow x - W J^\top (J W J^\top)^{-1} C(x)$ (quadratically convergent from a
+        step's small drift), then $v \leftarrow v - W J^\top (J W J^\top)^{-1} J v$ at the new
+        positions. Pinned particles (`w = 0`) do not move. Differentiable (the steps are
+        unrolled)."""
+        def correction(lin, x, rhs):
+            return _correction(lin.J, lin.JT, w, rhs, lin.solver, x, lambda b: _solve(lin, x, w, b))
 
+        for _ in range(iterations):
+            lin = _linearise(self.constraints, self.solver, x)
+            x = x - correction(lin, x, lin.c)
+        lin = _linearise(self.constraints, self.solver, x)
+        return x, v - correction(lin, x, lin.J(v))
 
-def contact_impulse(constraints, solver, x, v, w, normals, active):
-    r"""Velocities `(N, d)` after the impulses of the hard constraints and of the contacts
-    together (Baraff, *Analytical methods for dynamic simulation of non-penetrating rigid
-    bodies*, 1989, for bilateral contacts): the velocity `v` that a contact model has just reset
-    is changed by $W A^\top \mu$, with $A$ the constraints' $J$ stacked over the active
-    contacts' normals, so that $J v^+ = 0$ and every active contact keeps the normal velocity
-    the reset gave it ($n_i \cdot v^+_i = n_i \cdot v_i$). Where the reset was an impact with
-    restitution $e$ on a rigid body, this is that body's impact: its contact point leaves at
-    $-e$ times its approach speed, with the body's own impulses along the constraints.
+    def contact_impulse(self, x, v, w, normals, active) -> Float[Array, "N d"]:
+        r"""Velocities `(N, d)` after the impulses of the hard constraints and of the contacts
+        together (Baraff, *Analytical methods for dynamic simulation of non-penetrating rigid
+        bodies*, 1989, for bilateral contacts): the velocity `v` that a contact model has just
+        reset is changed by $W A^\top \mu$, with $A$ the constraints' $J$ stacked over the
+        active contacts' normals, so that $J v^+ = 0$ and every active contact keeps the normal
+        velocity the reset gave it ($n_i \cdot v^+_i = n_i \cdot v_i$). Where the reset was an
+        impact with restitution $e$ on a rigid body, this is that body's impact: its contact
+        point leaves at $-e$ times its approach speed, with the body's own impulses along the
+        constraints. Without an active contact `v` is returned unchanged.
 
-    `normals` `(K, N, d)` and `active` `(K, N)` (1 in contact, 0 not) per collider; `w` `(N,)`
-    the inverse masses (zero on pinned particles). The contacts are held at their velocities,
-    not released where they would pull (no complementarity). `solver` as for `multipliers`."""
-    lin = _linearise(constraints, solver, x)
-    n_c = lin.c.shape[0]
-    active = active.astype(x.dtype)
+        `normals` `(K, N, d)` and `active` `(K, N)` (true in contact) per collider. The contacts
+        are held at their velocities, not released where they would pull (no
+        complementarity)."""
+        lin = _linearise(self.constraints, self.solver, x)
+        n_c = lin.c.shape[0]
+        touching = jnp.any(active)
+        active = active.astype(x.dtype)
 
-    def apply_t(mu, nu):  # Aᵀ (μ, ν): (N, d)
-        return lin.JT(mu) + jnp.sum((active * nu)[..., None] * normals, axis=0)
+        def apply_t(mu, nu):  # Aᵀ (μ, ν): (N, d)
+            return lin.JT(mu) + jnp.sum((active * nu)[..., None] * normals, axis=0)
 
-    def apply(u):  # A u: constraint rows, then one contact row per collider and particle
-        return lin.J(u), active * jnp.sum(normals * u[None], axis=-1)
+        def apply(u):  # A u: constraint rows, then one contact row per collider and particle
+            return lin.J(u), active * jnp.sum(normals * u[None], axis=-1)
 
-    def matrix(z):  # A W Aᵀ, and the identity on the inactive contact rows
-        mu, nu = z
-        a_mu, a_nu = apply(w[:, None] * apply_t(mu, nu))
-        return a_mu, a_nu + (1 - active) * nu
+        def matrix(z):  # A W Aᵀ, and the identity on the inactive contact rows
+            mu, nu = z
+            a_mu, a_nu = apply(w[:, None] * apply_t(mu, nu))
+            return a_mu, a_nu + (1 - active) * nu
 
-    shape = (jax.ShapeDtypeStruct((n_c,), x.dtype), jax.ShapeDtypeStruct(active.shape, x.dtype))
-    operator = lx.FunctionLinearOperator(matrix, shape, (lx.symmetric_tag, lx.positive_semidefinite_tag))
-    rhs = (-lin.J(v), jnp.zeros_like(active))
-    solver = solver_for(solver, n_c + active.size, x.dtype)
-    return v + _correction(apply, lambda z: apply_t(*z), w, rhs, solver, x,
-                           lambda b: _scaled_solve(operator, b, solver))
+        shape = (jax.ShapeDtypeStruct((n_c,), x.dtype), jax.ShapeDtypeStruct(active.shape, x.dtype))
+        operator = lx.FunctionLinearOperator(matrix, shape, (lx.symmetric_tag, lx.positive_semidefinite_tag))
+        rhs = (-lin.J(v), jnp.zeros_like(active))
+        solver = solver_for(self.solver, n_c + active.size, x.dtype)
+        kicked = v + _correction(apply, lambda z: apply_t(*z), w, rhs, solver, x,
+                                 lambda b: _scaled_solve(operator, b, solver))
+        return jnp.where(touching, kicked, v)

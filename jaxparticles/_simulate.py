@@ -17,7 +17,8 @@ import jax.tree_util as jtu
 import numpy as np
 import optimistix as optx
 
-from . import _constraints, _failure
+from . import _failure
+from ._constraints import inverse_masses
 from ._colliders.base import AbstractCollider
 from ._contact_model import AbstractContactModel, ExactImpacts, HardContact, SoftContact, tolerance_for
 from ._neighbors import NeighborList
@@ -435,7 +436,7 @@ def _solve_chunks(s, field, solver, y0, args):
         # Every chunk integrates over the same concrete interval [0, every * dt] (exactly `every`
         # steps; traced start times would round into an extra step now and then), with the
         # vector field evaluated at the true time start + t.
-        term = diffrax.ODETerm(lambda t, y, args: f(t + start, y, args))
+        term = diffrax.ODETerm(f.shifted(start))
         sol = diffrax.diffeqsolve(
             term, solver, 0.0, length, s.dt, (x, v), args=args,
             saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=jnp.clip(ts - start, 0.0, length)), diffrax.SubSaveAt(t1=True)]),
@@ -499,13 +500,10 @@ def _solve_impacts(s, field, solver, y0, args, colliders, pairs):
             hit = impact & fired & (vn < 0)
             ve = ve.at[i].set(jnp.where(hit, ve[i] - (1.0 + col.contact.restitution) * vn * nrm, ve[i]))
             active = active.at[c, i].set(hit)
-        if field.constraints:
+        if field.constraints is not None:
             # The hard constraints' impulses with the impacts': a body of rods bounces as a body.
-            m, free = args
             normals = jnp.stack([jax.vmap(col.normal)(xe) for col in colliders])
-            kicked = _constraints.contact_impulse(field.constraints, field.constraint_solver, xe, ve,
-                                                  jnp.asarray(free, dtype) / m, normals, active)
-            ve = jnp.where(jnp.any(active), kicked, ve)
+            ve = field.constraints.contact_impulse(xe, ve, inverse_masses(*args, dtype), normals, active)
         failed = ~done & ~impact & (sol.result != diffrax.RESULTS.successful)
         result = diffrax.RESULTS.where(failed, sol.result, result)
         result = diffrax.RESULTS.where(broken & ~failed, diffrax.RESULTS.nonfinite, result)

@@ -5,6 +5,8 @@ from typing import ClassVar
 import diffrax
 import jax.tree_util as jtu
 
+from .._vector_field import VectorField, innermost_vector_field
+
 
 # Solvers that only evaluate the vector field, never its Jacobian (a whitelist: implicit and
 # any future Jacobian-using solvers must see a vector field that supports `jax.jvp`), besides
@@ -20,42 +22,11 @@ def evaluates_only(solver) -> bool:
     return isinstance(solver, _EXPLICIT_SOLVERS)
 
 
-def _innermost_vector_field(terms):
-    """The vector field of the term inside diffrax's wrappers (`WrapTerm`, ...), or None."""
-    term = terms
-    while hasattr(term, "term"):  # diffrax's wrappers hold the user's term
-        term = term.term
-    return getattr(term, "vector_field", None)
-
-
-def _is_jaxparticles_field(vf) -> bool:
-    from .._system import System, VectorField
-
-    return isinstance(vf, VectorField) or isinstance(getattr(vf, "__self__", None), System)
-
-
-def vector_field_of(terms, solver):
-    """The jaxparticles `VectorField` inside diffrax `terms`, for a solver that needs more than
-    its values (a linearisation, the hard constraints); `solver` names itself in the error."""
-    from .._system import VectorField
-
-    vf = _innermost_vector_field(terms)
-    if isinstance(vf, VectorField):
-        return vf
-    if _is_jaxparticles_field(vf):  # diffrax.ODETerm(system.vector_field)
-        return vf.__self__.prepare(solver)
-    raise ValueError(
-        f"{type(solver).__name__}: needs a jaxparticles vector field, got a term whose vector field is "
-        f"{type(vf).__name__}; use jaxparticles.simulate, or diffrax.ODETerm(system.prepare(solver))")
-
-
-def hard_constraints_of(terms, solver):
-    """`(constraints, constraint_solver)` of the jaxparticles vector field inside diffrax
-    `terms`, or `(None, None)` for any other vector field (which has none)."""
-    if not _is_jaxparticles_field(_innermost_vector_field(terms)):
-        return None, None
-    field = vector_field_of(terms, solver)
-    return field.constraints, field.constraint_solver
+def constraints_of(terms):
+    """The hard constraints (a `ConstraintSet`) of the jaxparticles vector field of diffrax
+    `terms`, or `None`: for a field without them, or for any other vector field (which has none)."""
+    vf = innermost_vector_field(terms)
+    return vf.constraints if isinstance(vf, VectorField) else None
 
 
 def position_rate(terms, t, y, args):
@@ -65,7 +36,7 @@ def position_rate(terms, t, y, args):
     evaluating the forces, which would otherwise be traced and differentiated with the step and
     only then removed by XLA as unused. Any other vector field is evaluated whole.
     """
-    if _is_jaxparticles_field(_innermost_vector_field(terms)):
+    if isinstance(innermost_vector_field(terms), VectorField):
         return y[1]
     return terms.vf(t, y, args)[0]
 

@@ -3,9 +3,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .. import _constraints
+from .._constraints import inverse_masses
 from .._validation import as_float
-from .base import AbstractPartitionedSolver, hard_constraints_of
+from .base import AbstractPartitionedSolver, constraints_of
 
 
 class HardContactEuler(AbstractPartitionedSolver):
@@ -26,7 +26,7 @@ class HardContactEuler(AbstractPartitionedSolver):
        step with a particle in resting or colliding contact, the velocities get the impulses of
        the constraints and contacts together
        ($v \leftarrow v + W A^\top\mu$ with $J v = 0$, each contact keeping its reset normal
-       velocity; see `jaxparticles._constraints.contact_impulse`): a rigid body of rods
+       velocity; see `ConstraintSet.contact_impulse` in `jaxparticles._constraints`): a rigid body of rods
        bounces as a rigid body, its contact point with restitution $k_r$.
 
     $k_r$ is each collider's `restitution`, $k_f$ its `friction`. Colliders' soft-contact energies
@@ -75,14 +75,11 @@ class HardContactEuler(AbstractPartitionedSolver):
         for k, c in enumerate(self.colliders):
             x1, v1, hit = self._colliding(c, x1, v1, free)
             touching[k] = (touching[k] | hit) & free[:, 0]
-        constraints, constraint_solver = hard_constraints_of(terms, self)
-        if constraints:
-            m = args[0]
-            active = jnp.stack(touching)
+        constraints = constraints_of(terms)
+        if constraints is not None:
             normals = jnp.stack([jax.vmap(c.normal)(x1) for c in self.colliders])
-            w = free[:, 0].astype(x1.dtype) / m
-            kicked = _constraints.contact_impulse(constraints, constraint_solver, x1, v1, w, normals, active)
-            v1 = jnp.where(jnp.any(active), kicked, v1)
+            w = inverse_masses(args[0], args[1], x1.dtype)
+            v1 = constraints.contact_impulse(x1, v1, w, normals, jnp.stack(touching))
         y1 = (x1, v1)
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 

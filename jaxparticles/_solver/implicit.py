@@ -50,7 +50,8 @@ import optimistix as optx
 from .._cg import ConjugateGradient
 from .._preconditioner import coarse_correction
 from .._relative import Relative
-from .base import AbstractPartitionedSolver, vector_field_of
+from .._vector_field import field_of
+from .base import AbstractPartitionedSolver
 
 # Particles from which a grid cloth's steps use the two-level preconditioner by default (about
 # 32 particles an aggregate). Below, Jacobi needs few iterations and the coarse matrix's
@@ -121,7 +122,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
-        y1, result = _step(self, vector_field_of(terms, self), t0, t1, y0, args)
+        y1, result = _step(self, field_of(terms, self), t0, t1, y0, args)
         return y1, None, dict(y0=y0, y1=y1), None, result
 
     def _coarse(self, lin, m, mask, h, d, reverse=False):

@@ -3,8 +3,9 @@
 import diffrax
 import equinox as eqx
 
-from .. import _constraints
-from .base import AbstractPartitionedSolver, evaluates_only, vector_field_of
+from .._constraints import inverse_masses
+from .._vector_field import field_of
+from .base import AbstractPartitionedSolver, evaluates_only
 
 
 class ProjectedSolver(AbstractPartitionedSolver):
@@ -56,12 +57,11 @@ class ProjectedSolver(AbstractPartitionedSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         y1, error, _, solver_state, result = self.solver.step(terms, t0, t1, y0, args, solver_state, made_jump)
-        field = vector_field_of(terms, self)
-        if field.constraints:
+        constraints = field_of(terms, self).constraints
+        if constraints is not None:
             x1, v1 = y1
             m, free = args
-            y1 = _constraints.project(field.constraints, field.constraint_solver, x1, v1, free.astype(x1.dtype) / m,
-                                      self.iterations)
+            y1 = constraints.project(x1, v1, inverse_masses(m, free, x1.dtype), self.iterations)
         return y1, error, dict(y0=y0, y1=y1), solver_state, result
 
     def func(self, terms, t0, y0, args):
