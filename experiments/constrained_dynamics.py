@@ -7,7 +7,8 @@ released horizontal) for 2 s, through
 - the penalty `jp.Constraint(jp.Distance(r), ..., stiffness=k)` (k = 1e3 and 1e5 N/m for the
   pendulum, 1e4 and 1e6 N/m for the rope), stepped by symplectic Euler;
 - `jp.HardConstraint(jp.Distance(r), ...)` stepped by velocity Verlet, by velocity Verlet projected
-  back onto the constraints each step (`jp.ProjectedSolver`), and by `diffrax.Tsit5` at fixed steps.
+  back onto the constraints each step (`jp.ProjectedSolver`), and by `diffrax.Tsit5` at fixed steps (the plain Verlet and Tsit5 rows
+  with `project=False`: `jp.simulate` projects fixed steps onto hard constraints by default).
 
 For each: the largest good step (by bisection in [1e-4, 0.1] s: a step is good when 1 s stays
 finite with every length within 10 % of its rest value, so a soft penalty can fail at any
@@ -53,12 +54,13 @@ def rope(links=30, link=0.05):
 
 def systems(pairs, link, stiffnesses):
     """(label, system, solver) for each method."""
-    rows = [(f"penalty k = {k:.0e} N/m", jp.System([GRAVITY, jp.Constraint(jp.Distance(link), pairs, k)]), jp.SymplecticEuler())
-            for k in stiffnesses]
+    rows = [(f"penalty k = {k:.0e} N/m", jp.System([GRAVITY, jp.Constraint(jp.Distance(link), pairs, k)]),
+             jp.SymplecticEuler(), {}) for k in stiffnesses]
     hard = jp.System([GRAVITY], constraints=[jp.HardConstraint(jp.Distance(link), pairs)])
-    rows += [("hard, velocity Verlet", hard, jp.VelocityVerlet()),
-             ("hard, projected Verlet", hard, jp.ProjectedSolver(jp.VelocityVerlet())),
-             ("hard, Tsit5", hard, diffrax.Tsit5())]
+    # simulate projects fixed steps onto hard constraints by default; the plain rows opt out.
+    rows += [("hard, velocity Verlet", hard, jp.VelocityVerlet(), {"project": False}),
+             ("hard, projected Verlet", hard, jp.ProjectedSolver(jp.VelocityVerlet()), {}),
+             ("hard, Tsit5", hard, diffrax.Tsit5(), {"project": False})]
     return rows
 
 
@@ -70,21 +72,22 @@ def energy(x, v, m):
     return 0.5 * jnp.einsum("n,tnd->t", m, v * v) + G * jnp.einsum("n,tn->t", m, x[..., 1])
 
 
-def stable(system, p, pairs, link, solver, dt):
-    traj = jp.simulate(system, p, t1=1.0, dt=dt, solver=solver, saveat=jnp.linspace(0.0, 1.0, 21), throw=False)
+def stable(system, p, pairs, link, solver, dt, options):
+    traj = jp.simulate(system, p, t1=1.0, dt=dt, solver=solver, saveat=jnp.linspace(0.0, 1.0, 21), throw=False,
+                       **options)
     ok = bool(traj.succeeded) and bool(jnp.all(jnp.isfinite(traj.x)))
     return ok and float(jnp.max(jnp.abs(lengths(traj.x, pairs) - link))) < 0.1 * link
 
 
-def largest_stable(system, p, pairs, link, solver, lo=1e-4, hi=0.1) -> str:
+def largest_stable(system, p, pairs, link, solver, options, lo=1e-4, hi=0.1) -> str:
     """The largest stable step (s) in [lo, hi], by bisection to within 3 %, as text."""
-    if stable(system, p, pairs, link, solver, hi):
+    if stable(system, p, pairs, link, solver, hi, options):
         return f">= {hi:.1e}"
-    if not stable(system, p, pairs, link, solver, lo):
+    if not stable(system, p, pairs, link, solver, lo, options):
         return f"< {lo:.1e}"
     for _ in range(8):
         mid = np.sqrt(lo * hi)
-        lo, hi = (mid, hi) if stable(system, p, pairs, link, solver, mid) else (lo, mid)
+        lo, hi = (mid, hi) if stable(system, p, pairs, link, solver, mid, options) else (lo, mid)
     return f"{lo:.2e}"
 
 
@@ -93,13 +96,14 @@ def compare(name, p, pairs, link, t1, stiffnesses):
     print(f"{'method':<26}{'largest good dt (s)':>22}{'max |c| (m)':>13}{'max |E - E0| (J)':>18}{'wall (s)':>10}")
     ts = jnp.linspace(0.0, t1, 501)
     curves = {}
-    for label, system, solver in systems(pairs, link, stiffnesses):
-        run = eqx.filter_jit(lambda s: jp.simulate(s, p, t1=t1, dt=1e-3, solver=solver, saveat=ts, throw=False))
+    for label, system, solver, options in systems(pairs, link, stiffnesses):
+        run = eqx.filter_jit(lambda s: jp.simulate(s, p, t1=t1, dt=1e-3, solver=solver, saveat=ts, throw=False,
+                                                   **options))
         traj = run(system)
         seconds = best_time(lambda: jax.block_until_ready(run(system).x))
         c = jnp.max(jnp.abs(lengths(traj.x, pairs) - link), axis=-1)
         e = jnp.abs(energy(traj.x, traj.v, p.m) - energy(traj.x[:1], traj.v[:1], p.m)[0])
-        dt_max = largest_stable(system, p, pairs, link, solver)
+        dt_max = largest_stable(system, p, pairs, link, solver, options)
         if bool(jnp.all(jnp.isfinite(c))):
             errors = f"{float(c.max()):13.2e}{float(e.max()):18.2e}"
         else:

@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._forces.base import wrap_fn
+from ._forces.constraint import row_axes, rows_applied
 from ._relative import Relative
 from ._validation import as_float, as_index, check_index_range, check_scalar_or, concrete
 
@@ -69,7 +70,8 @@ class HardConstraint(eqx.Module):
         `lambda xs: jnp.sum(xs[0] ** 2) - R**2` for a bead on a circular wire of radius `R`
         about the origin (an `eqx.Module` keeps its parameters differentiable).
     - `indices`: which particles, `(k,)` for one constraint or `(M, k)` for `M` of the same
-        function (vectorised with `jax.vmap`).
+        function (vectorised with `jax.vmap`). A [`jaxparticles.Distance`][] may have one
+        length per row, `(M,)`: rods of different lengths in one constraint.
     - `stiffness`: $k_s$ (1/s²), the feedback gain on $c$ against drift, `>= 0`, a scalar or
         `(M,)`. Default 100.
     - `damping`: $k_d$ (1/s), the feedback gain on $\dot c$, `>= 0`, a scalar or `(M,)`.
@@ -94,6 +96,7 @@ class HardConstraint(eqx.Module):
         if indices.ndim not in (1, 2) or indices.shape[-1] == 0:
             raise ValueError(f"HardConstraint.indices: expected shape (k,) or (M, k), got shape {indices.shape}")
         self.indices = indices
+        row_axes(self.fn, indices, "HardConstraint")
         self.row_band = _row_band(indices)
         shape = indices.shape[:-1]
         for name, value in (("stiffness", stiffness), ("damping", damping)):
@@ -107,8 +110,11 @@ class HardConstraint(eqx.Module):
         field."""
         x = check_index_range(self.indices, x.shape[0], "HardConstraint.indices", x)
         xs = jax.ShapeDtypeStruct((self.indices.shape[-1], x.shape[1]), x.dtype)
+        fn = self.fn
+        if row_axes(fn, self.indices, "HardConstraint") is not None:
+            fn = jax.tree.map(lambda a: a[0], fn)  # one row's function
         try:
-            out = jax.eval_shape(self.fn, xs)
+            out = jax.eval_shape(fn, xs)
         except Exception as e:
             raise ValueError(f"HardConstraint.fn: cannot be called with the chosen positions of shape "
                              f"{xs.shape} (k, d): {type(e).__name__}: {e}") from None
@@ -143,7 +149,8 @@ class HardConstraint(eqx.Module):
         `(M, k)` indices."""
         if self.indices.ndim == 1:
             return jnp.asarray(self.fn(x[self.indices]))
-        return jax.vmap(lambda xs: jnp.asarray(self.fn(xs)))(x[self.indices])
+        axes = row_axes(self.fn, self.indices, "HardConstraint")
+        return rows_applied(lambda fn, xs: jnp.asarray(fn(xs)), self.fn, axes, x[self.indices])
 
     def _gains(self, shape: tuple, dtype) -> tuple[Array, Array]:
         """`(ks, kd)` broadcast to the shape of `values` and flattened."""

@@ -24,14 +24,24 @@ _HINTS = {
     "dt_min_reached": "the adaptive step size fell below the controller's dtmin: the system is too "
     "stiff for this solver here. Use an implicit solver (jaxparticles.ImplicitEuler(), diffrax.Kvaerno5()), a smaller stiffness, "
     "or a lower dtmin.",
-    "nonlinear_max_steps_reached": "an implicit solver's root finder (or its linear solve) did not converge. "
+    "nonlinear_max_steps_reached": "an implicit solver's root finder did not converge. "
     "Use a smaller dt, or looser tolerances or a larger budget: for jaxparticles.ImplicitEuler/ImplicitMidpoint "
-    "rtol=, atol=, max_cg_steps= (conjugate gradients) or max_newton_steps= (newton=True); for diffrax's "
+    "(newton=True) newton_rtol=, newton_atol=, max_newton_steps=; for diffrax's "
     "implicit solvers a root_finder with looser rtol/atol (e.g. diffrax.VeryChord(rtol=1e-8, atol=1e-8)).",
-    "nonlinear_divergence": "an implicit solver's root finder diverged. Use a smaller dt, a Newton root finder "
-    "(root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
+    "nonlinear_divergence": "an implicit step diverged: in jaxparticles.ImplicitEuler/ImplicitMidpoint, a step "
+    "raised the energy beyond what the forces can supply (energy_rtol=), as the midpoint rule's corrections do "
+    "where stiff contact starts within a step; use jaxparticles.ImplicitEuler() or a smaller dt. For diffrax's implicit "
+    "solvers: a smaller dt, a Newton root finder (root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
     "adaptive stepsize_controller so that diverging steps are retried smaller.",
+    "breakdown": "a linear solve broke down or did not converge: in jaxparticles.ImplicitEuler/ImplicitMidpoint, "
+    "the conjugate gradients on the step's matrix M + theta h D + theta^2 h^2 K (max_cg_steps= iterations). "
+    "Use a smaller dt, or a larger max_cg_steps= or looser rtol=/atol=.",
 }
+# Added to the breakdown hint for a system whose linearisation takes an energy's Hessian as it is.
+INDEFINITE = (" The likely cause: conjugate gradients need a positive definite matrix, and the Hessians of "
+              "this system's multi-particle energies ({names}) are taken as they are, which can be "
+              "indefinite (a bending energy on triples of particles is): lower their stiffness, or use a "
+              "smaller dt.")
 _DIFFRAX_CODES = ("max_steps_reached", "dt_min_reached", "nonlinear_max_steps_reached", "nonlinear_divergence",
                   "singular", "breakdown", "stagnation", "conlim", "nonfinite_input", "nonfinite",
                   "max_steps_rejected", "internal_error")
@@ -60,9 +70,29 @@ NONFINITE_GRADIENT = (
 )
 
 
-def diffrax_conditions(result: diffrax.RESULTS, max_steps) -> list:
+def message(result, max_steps=None, indefinite: tuple[str, ...] = ()) -> str:
+    """What a concrete failed `result` (a `diffrax.RESULTS`) means and what to change, or `""`
+    for `successful`. `indefinite` names the system's energies whose Hessians an implicit step
+    takes as they are (for a conjugate-gradient breakdown)."""
+    for name in _DIFFRAX_CODES:
+        item = getattr(diffrax.RESULTS, name, None)
+        if item is not None and bool(result == item):
+            hint = NONFINITE_STATE if name == "nonfinite" else _HINTS.get(name)
+            if hint is None:
+                return f"the solve failed: {diffrax.RESULTS[item]}"
+            text = hint.format(max_steps="max_steps" if max_steps is None else max_steps)
+            if name == "breakdown" and indefinite:
+                text += INDEFINITE.format(names=", ".join(indefinite))
+            return text
+    if bool(result == diffrax.RESULTS.successful):
+        return ""
+    return f"the solve failed: {diffrax.RESULTS[result]}"
+
+
+def diffrax_conditions(result: diffrax.RESULTS, max_steps, indefinite: tuple[str, ...] = ()) -> list:
     """`(failed, message)` for each of diffrax's failure codes, then one for any other code that
-    is not `successful`, for `checked`. Uses diffrax's public `RESULTS` only."""
+    is not `successful`, for `checked`. Uses diffrax's public `RESULTS` only. `indefinite` as
+    for `message`."""
     out = []
     for name in _DIFFRAX_CODES:
         item = getattr(diffrax.RESULTS, name, None)
@@ -70,6 +100,8 @@ def diffrax_conditions(result: diffrax.RESULTS, max_steps) -> list:
             continue
         hint = NONFINITE_STATE if name == "nonfinite" else _HINTS.get(name)
         text = hint.format(max_steps=max_steps) if hint else f"the solve failed: {diffrax.RESULTS[item]}"
+        if name == "breakdown" and indefinite:
+            text += INDEFINITE.format(names=", ".join(indefinite))
         out.append((result == item, text))
     out.append((result != diffrax.RESULTS.successful, "the solve failed (diffrax reported an unsuccessful result)"))
     return out

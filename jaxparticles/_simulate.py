@@ -20,11 +20,15 @@ import optimistix as optx
 from . import _failure
 from ._constraints import inverse_masses
 from ._colliders.base import AbstractCollider
+from ._forces.base import AbstractGridInteraction, AbstractPairInteraction, AbstractPotential
+from ._forces.gravity import Gravity
+from ._forces.mouse import MouseSpring
 from ._contact_model import AbstractContactModel, ExactImpacts, HardContact, SoftContact, tolerance_for
 from ._neighbors import NeighborList
 from ._particles import Particles
 from ._solver.base import AbstractPartitionedSolver
 from ._solver.hard_contact import HardContactEuler
+from ._solver.projected import ProjectedSolver
 from ._solver.symplectic_euler import SymplecticEuler
 from ._system import System
 from ._trajectory import Trajectory
@@ -54,6 +58,7 @@ def simulate(
     throw: bool = True,
     contact: AbstractContactModel | None = None,
     rebuild_every: int | None = None,
+    project: bool | None = None,
 ) -> Trajectory:
     r"""Integrate $\dot x = v$, $\dot v = f(x, v, t)/m$ from `t0` to `t1` with diffrax.
 
@@ -101,6 +106,16 @@ def simulate(
         `None`: the lists stay as built. Either way, a list that overflowed or went stale (a
         particle more than `skin / 2` from where it was built, at a saved state or a rebuild)
         is a failure, never silently missed pairs.
+    - `project`: whether each fixed step's end is projected back onto the system's hard
+        constraints ([`jaxparticles.ProjectedSolver`][]: positions onto $C = 0$, velocities onto
+        $\dot C = 0$). Default `None`: projected wherever the system has hard constraints and
+        the steps are fixed (every fixed-step solver, the hard contact model's step too), so
+        that a *hard* constraint holds to the projection's precision instead of drifting by
+        the solver's truncation error (millimetres over seconds for symplectic Euler at 1 ms;
+        the constraints guide has a table per solver); adaptive steps are not projected (their
+        error control bounds the drift). `False`: never (the multipliers' feedback alone pulls
+        drift back); `True`: as the default, but a `ValueError` where steps are adaptive. A
+        `ProjectedSolver` passed is used as it is.
 
     **Returns:** a [`jaxparticles.Trajectory`][] with `ts` `(T,)`, `x` and `v` `(T, N, d)`.
 
@@ -108,13 +123,15 @@ def simulate(
     the masses and the initial state).
     """
     s = _setup(system, particles, t0, t1, dt, solver, saveat, stepsize_controller, adjoint, max_steps, contact,
-               rebuild_every)
+               rebuild_every, project)
     # Prepared now, while what is concrete is known (`specialize`); then solved as one program.
     field = system.prepare(s.solver, s.adjoint, colliders=isinstance(s.contact, SoftContact))
     solver = s.solver
     if isinstance(s.contact, HardContact):
         solver = HardContactEuler(tuple(c.specialize() for c in system.colliders), s.contact.distance_tol,
                                   s.contact.velocity_tol)
+    if s.project:
+        solver = ProjectedSolver(solver)
     events = _impact_events(system, particles) if isinstance(s.contact, ExactImpacts) else None
     return _run(s, field, solver, particles, events, throw)
 
@@ -166,9 +183,14 @@ class _Setup(NamedTuple):
     contact: AbstractContactModel
     rebuild_every: int | None
     neighbors: bool  # whether the system holds neighbour lists
+    # The multi-particle energies whose Hessians an implicit step takes as they are (named in a
+    # conjugate-gradient breakdown's message).
+    indefinite: tuple[str, ...] = ()
+    project: bool = False  # whether the solver is wrapped in a ProjectedSolver
 
 
-def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, max_steps, contact, rebuild_every):
+def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, max_steps, contact, rebuild_every,
+           project=None):
     if not isinstance(system, System):
         raise ValueError(f"simulate: system must be a jaxparticles.System, got {type(system).__name__}")
     if not isinstance(particles, Particles):
@@ -234,7 +256,33 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
     adjoint = _checkpointed_adjoint(adjoint, given_adjoint, steps, max_steps, 2 * x0.size * x0.dtype.itemsize)
     saveat, ts = _saveat(saveat, t0, t1, x0.dtype, segmented=exact or rebuild_every is not None)
     n = n if rebuild_every is not None else None
-    return _Setup(x0, t0, t1, dt, solver, controller, adjoint, max_steps, saveat, ts, n, contact, rebuild_every, neighbors)
+    indefinite = _energies_taken_as_they_are(system) if getattr(solver, "implicit", False) else ()
+    project = _projects(project, system, solver, controller, exact)
+    return _Setup(x0, t0, t1, dt, solver, controller, adjoint, max_steps, saveat, ts, n, contact, rebuild_every, neighbors,
+                  indefinite, project)
+
+
+def _projects(project, system, solver, controller, exact) -> bool:
+    """Whether `simulate` wraps its solver in a `ProjectedSolver` (see `simulate`'s `project`)."""
+    if project is not None and not isinstance(project, bool):
+        raise ValueError(f"simulate: project must be True, False or None, got {project!r}")
+    if project is False or not system.constraints or isinstance(solver, ProjectedSolver):
+        return False
+    fixed = isinstance(controller, (diffrax.ConstantStepSize, diffrax.StepTo))
+    if project and (exact or not fixed):
+        raise ValueError("simulate: project=True projects each fixed step onto the hard constraints; with adaptive "
+                         "steps (or exact impacts) the error control bounds the drift instead: use fixed steps or "
+                         "leave project out")
+    return fixed and not exact
+
+
+def _energies_taken_as_they_are(system) -> tuple[str, ...]:
+    """The type names of `system`'s potentials whose Hessians an implicit step takes as they are
+    (no per-element projection), other than those known convex (gravity, the mouse spring,
+    colliders' penalties); pair and grid interactions project their own blocks."""
+    convex = (Gravity, MouseSpring, AbstractCollider, AbstractPairInteraction, AbstractGridInteraction)
+    names = [type(f).__name__ for f in system.forces if isinstance(f, AbstractPotential) and not isinstance(f, convex)]
+    return tuple(dict.fromkeys(names))
 
 
 def _contact_model(contact, solver):
@@ -536,7 +584,7 @@ def _finish(out: _Solved, s: _Setup, throw: bool) -> Trajectory:
                                    out.result)
     lost = jnp.zeros((), bool) if out.lost_pairs is None else out.lost_pairs
     traj = Trajectory(ts=out.ts, x=out.x, v=out.v, result=result, num_steps=out.num_steps, impacts=out.impacts,
-                      lost_pairs=lost)
+                      lost_pairs=lost, indefinite_energies=s.indefinite)
     if not throw:
         return traj
     conditions = []
@@ -546,7 +594,7 @@ def _finish(out: _Solved, s: _Setup, throw: bool) -> Trajectory:
         conditions.append((out.too_many_impacts, f"more than max_impacts={s.contact.max_impacts} impacts before t1; "
                            "raise ExactImpacts(max_impacts=), or use SoftContact() or HardContact() for resting contact"))
     # (A non-finite state is already in `result` as diffrax's `nonfinite`.)
-    conditions += _failure.diffrax_conditions(result, s.max_steps)
+    conditions += _failure.diffrax_conditions(result, s.max_steps, s.indefinite)
     x, v = _failure.checked((traj.x, traj.v), conditions)
     return eqx.tree_at(lambda t: (t.x, t.v), traj, (x, v))
 

@@ -193,6 +193,18 @@ class VectorField(eqx.Module):
         constraints."""
         return _multipliers(self, x, v, m, free, self._t(t))
 
+    def potential_energy(self, x, m, t) -> Scalar:
+        """The forces' summed potential energy (J) at positions `x` `(N, d)`, time `t` (s)."""
+        return potential_energy(self.forces or (), x, m, self._t(t))
+
+    def direct_power(self, x, v, m, t) -> Scalar:
+        r"""The power (W) of the direct forces (those declared neither by an energy nor by a
+        dissipation, e.g. `ForceField`), $\sum_i F_i \cdot v_i$: what they can supply beyond the
+        energies."""
+        direct = [g for g in self.forces or () if isinstance(g, AbstractDirectForce)]
+        t = self._t(t)
+        return sum((jnp.sum(g.direct_force(x, v, m, t) * v) for g in direct), jnp.zeros((), x.dtype))
+
     def acceleration(self, t, x, v, m, free) -> Float[Array, "N d"]:
         """`f/m` (m/s²) `(N, d)` of the applied and constraint forces, zero where `free` `(N,)`
         is 0."""

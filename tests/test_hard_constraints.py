@@ -110,7 +110,8 @@ def test_bead_on_a_wire_stays_on_it_and_keeps_its_energy(x64, solver, c_max, e_m
     R = 0.5
     p, system = _bead(R)
     ts = jnp.linspace(0.0, 10.0, 1001)
-    traj = jp.simulate(system, p, t1=10.0, dt=1e-3, solver=solver, saveat=ts)
+    # (project=False: each solver's own drift; a ProjectedSolver passed projects all the same.)
+    traj = jp.simulate(system, p, t1=10.0, dt=1e-3, solver=solver, saveat=ts, project=False)
     c = np.abs(np.linalg.norm(np.asarray(traj.x[:, 0]), axis=1) - R)
     energy = 0.5 * 0.2 * np.sum(np.asarray(traj.v[:, 0]) ** 2, axis=1) + 0.2 * G * np.asarray(traj.x[:, 0, 1])
     assert c.max() < c_max
@@ -377,13 +378,25 @@ def test_a_braced_plate_bounces_as_a_rigid_body_and_stays_projected(x64):
                    jp.HardConstraint(jp.Distance(a * np.sqrt(2)), jnp.asarray(rods[n_edge:]))]
     floor = jp.Plane(jnp.zeros(2), jnp.array([0.0, 1.0]), restitution=e)
     p = jp.Particles(jnp.asarray(x), jnp.broadcast_to(jnp.array([0.0, -u]), x.shape), m=m)
-    traj = jp.simulate(jp.System([], colliders=[floor], constraints=constraints), p, t1=h, dt=h,
-                       contact=jp.HardContact(), saveat=jnp.array([h]))
+    lengths = np.linalg.norm(x[rods[:, 1]] - x[rods[:, 0]], axis=1)
+    bounce = lambda **kw: jp.simulate(jp.System([], colliders=[floor], constraints=constraints), p, t1=h, dt=h,
+                                      contact=jp.HardContact(), saveat=jnp.array([h]), **kw)
+    traj = bounce(project=False)  # the impulses alone: Newton's law
     expected = _rigid_bounce(np.asarray(traj.x[0]), np.full(len(x), m), u, e)[3]
     np.testing.assert_allclose(traj.v[0], expected, atol=1e-8)
+    # The corner put back onto the floor leaves the unprojected step's edge rods stretched; by
+    # default the step is projected back onto the rods (positions, then velocities): lengths to
+    # the least squares' tolerance (1.8e-12 relative), and a rigid motion, every rod's rate
+    # (x_j - x_i).(v_j - v_i) zero.
+    xs = lambda t: np.asarray(t.x[0])
+    length_error = lambda t: np.max(np.abs(np.linalg.norm(xs(t)[rods[:, 1]] - xs(t)[rods[:, 0]], axis=-1) - lengths))
+    projected = bounce()
+    assert length_error(projected) < 1e-10 < length_error(traj)
+    v1 = np.asarray(projected.v[0])
+    rates = np.sum((xs(projected)[rods[:, 1]] - xs(projected)[rods[:, 0]]) * (v1[rods[:, 1]] - v1[rods[:, 0]]), axis=-1)
+    assert np.max(np.abs(rates)) < 1e-10
     # Pinned at corner 0 and swinging under gravity with each step projected (Gauss-Newton steps
     # on the factor): every rod keeps its length to 1e-12 m over 0.1 s of symplectic Euler.
-    lengths = np.linalg.norm(x[rods[:, 1]] - x[rods[:, 0]], axis=1)
     system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=constraints)
     traj = jp.simulate(system, jp.Particles(jnp.asarray(x), m=m, pinned=[0]), t1=0.1, dt=1e-3,
                        solver=jp.ProjectedSolver(jp.SymplecticEuler()), saveat=jnp.array([0.05, 0.1]))

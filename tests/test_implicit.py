@@ -501,7 +501,9 @@ def test_an_unconverged_solve_is_a_failure_raised_or_returned():
         jax.jit(jax.grad(lambda k: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.forces[1].stiffness, system, k), p, t1=0.1,
                                                          dt=1 / 60, solver=starved).x)))(jnp.array(1e5)).block_until_ready()
     traj = jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=starved, throw=False)
-    assert traj.result == diffrax.RESULTS.nonlinear_max_steps_reached
+    # Returned, it reads as what it is: the step's conjugate gradients, not a root finder.
+    assert traj.result == diffrax.RESULTS.breakdown
+    assert "conjugate gradients" in traj.message and "max_cg_steps" in traj.message
     newton = jp.ImplicitEuler(newton=True, max_newton_steps=1, newton_rtol=1e-12, newton_atol=1e-12)
     assert jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=newton, throw=False).result != diffrax.RESULTS.successful
 

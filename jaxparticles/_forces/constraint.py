@@ -19,7 +19,11 @@ class Coincidence(eqx.Module):
 class Distance(eqx.Module):
     r"""Witkin's behaviour function $c(x_1, x_2) = |x_1 - x_2| - r$: the particles should
     be `r` apart. Call with positions `(2, d)`; returns a scalar. `r` (m) is a differentiable leaf.
-    Finite, with finite gradients, at $x_1 = x_2$."""
+    Finite, with finite gradients, at $x_1 = x_2$.
+
+    In a [`jaxparticles.Constraint`][] or [`jaxparticles.HardConstraint`][] over `(M, 2)`
+    indices, `r` is a scalar (every row the same length) or `(M,)`, one length per row, as for
+    `Springs`' rest lengths; any other shape is a `ValueError` there."""
 
     r: Float[Array, ""]
 
@@ -29,6 +33,26 @@ class Distance(eqx.Module):
 
     def __call__(self, xs):
         return safe_norm(xs[0] - xs[1]) - self.r
+
+
+def row_axes(fn, indices, owner: str):
+    """`jax.vmap`'s `in_axes` for `fn` over the rows of `(M, k)` `indices`: `None` (every row
+    shares `fn`), or, for a [`jaxparticles.Distance`][] with one length per row, its `r` mapped
+    over the rows. Raises `ValueError` naming `owner` for a length of any other shape."""
+    if not isinstance(fn, Distance):
+        return None
+    r_shape = jnp.shape(fn.r)
+    if r_shape == ():
+        return None
+    if indices.ndim == 2 and r_shape == (indices.shape[0],):
+        return jax.tree.map(lambda _: 0, fn)
+    rows = "one constraint, so a scalar" if indices.ndim == 1 else f"a scalar or one per row, ({indices.shape[0]},)"
+    raise ValueError(f"{owner}.fn: Distance.r has shape {r_shape}; expected {rows}")
+
+
+def rows_applied(f, fn, axes, *arrays):
+    """`f(fn, *rows)` for each row of `arrays` `(M, ...)` (`jax.vmap`), `fn` mapped by `axes`."""
+    return jax.vmap(f, in_axes=(axes,) + (0,) * len(arrays))(fn, *arrays)
 
 
 class Constraint(AbstractPotential, AbstractDissipation):
@@ -47,7 +71,8 @@ class Constraint(AbstractPotential, AbstractDissipation):
         [`jaxparticles.Distance`][]`(r)`, or any function (an `eqx.Module` keeps its parameters
         differentiable).
     - `indices`: which particles, `(k,)` for one constraint, or `(M, k)` for `M` constraints of
-        the same function (vectorised with `jax.vmap`).
+        the same function (vectorised with `jax.vmap`; a `Distance` may have one length per
+        row).
     - `stiffness`: $k_s$, `>= 0`, a scalar or `(M,)`. Units: N per unit of `c` per unit of `c`
         per metre, i.e. N/m when `c` is a length.
     - `damping`: $k_d$, `>= 0`, scalar or `(M,)`. Default 0.
@@ -64,6 +89,7 @@ class Constraint(AbstractPotential, AbstractDissipation):
         if indices.ndim not in (1, 2) or indices.shape[-1] == 0:
             raise ValueError(f"Constraint.indices: expected shape (k,) or (M, k), got shape {indices.shape}")
         self.indices = indices
+        row_axes(self.fn, indices, "Constraint")
         shape = indices.shape[:-1]
         for name, value in (("stiffness", stiffness), ("damping", damping)):
             a = check_scalar_or(as_float(value, f"Constraint.{name}", sign="nonnegative"), shape, f"Constraint.{name}", "one per constraint")
@@ -73,10 +99,12 @@ class Constraint(AbstractPotential, AbstractDissipation):
         return check_index_range(self.indices, x.shape[0], "Constraint.indices", x)
 
     def _batched(self, f, *arrays):
-        # One constraint: indices (k,). Many: (M, k), the same function vmapped over M.
+        # One constraint: indices (k,). Many: (M, k), the function vmapped over M (a Distance's
+        # lengths with it, where there is one per row). `f(fn, *rows)`.
         if self.indices.ndim == 1:
-            return f(*(a[self.indices] for a in arrays))
-        return jax.vmap(f)(*(a[self.indices] for a in arrays))
+            return f(self.fn, *(a[self.indices] for a in arrays))
+        return rows_applied(f, self.fn, row_axes(self.fn, self.indices, "Constraint"),
+                            *(a[self.indices] for a in arrays))
 
     def _sum_sq(self, coef, c):
         c = jnp.asarray(c)
@@ -86,9 +114,9 @@ class Constraint(AbstractPotential, AbstractDissipation):
 
     def potential_energy(self, x, m, t):
         del m, t
-        return self._sum_sq(self.stiffness, self._batched(self.fn, x))
+        return self._sum_sq(self.stiffness, self._batched(lambda fn, xs: fn(xs), x))
 
     def dissipation(self, x, v, m, t):
         del m, t
-        c_dot = self._batched(lambda xs, vs: jax.jvp(self.fn, (xs,), (vs,))[1], x, v)
+        c_dot = self._batched(lambda fn, xs, vs: jax.jvp(fn, (xs,), (vs,))[1], x, v)
         return self._sum_sq(self.damping, c_dot)

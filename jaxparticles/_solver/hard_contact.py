@@ -76,7 +76,7 @@ class HardContactEuler(AbstractPartitionedSolver):
             x1, v1, hit = self._colliding(c, x1, v1, free)
             touching[k] = (touching[k] | hit) & free[:, 0]
         constraints = constraints_of(terms)
-        if constraints is not None:
+        if constraints is not None and self.colliders:  # (without colliders there is no impulse)
             normals = jnp.stack([jax.vmap(c.normal)(x1) for c in self.colliders])
             w = inverse_masses(args[0], args[1], x1.dtype)
             v1 = constraints.contact_impulse(x1, v1, w, normals, jnp.stack(touching))

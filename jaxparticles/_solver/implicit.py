@@ -32,8 +32,13 @@ rules; with one linear solve a step and reverse-only forces, `_one_solve`'s rule
 implicit function theorem in one pullback), never through the iterations. The conjugate
 gradients' tolerances are relative to each right-hand side, so the derivative rules' solves,
 whose right-hand sides are cotangents or tangents of any size, are as accurate as the step's.
-A solve that does not converge is a failed step (`diffrax.RESULTS.nonlinear_max_steps_reached`,
-raised or returned by `simulate` like every failure), never a silently wrong step.
+A step that fails is reported, raised or returned by `simulate` like every failure, never
+silently taken: a conjugate-gradient solve that breaks down or does not converge is
+`diffrax.RESULTS.breakdown`; a step of the midpoint rule after which the energy exceeds what the
+solve started with plus what its forces can supply (`energy_rtol`) is
+`diffrax.RESULTS.nonlinear_divergence` (its corrections diverge where stiff contact starts
+within a step); Newton's method that does not converge (`newton=True`) is
+`diffrax.RESULTS.nonlinear_max_steps_reached`.
 """
 
 import functools
@@ -112,6 +117,21 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     def init(self, terms, t0, t1, y0, args):
         return None
 
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del made_jump
+        field = field_of(terms, self)
+        y1, result = _step(self, field, t0, t1, y0, args)
+        solver_state, result = self._checked(field, t0, t1, y0, y1, args, solver_state, result)
+        # A failed step is not taken: the solve stops at the last good state, reported.
+        ok = result == diffrax.RESULTS.successful
+        y1 = jax.tree.map(lambda new, old: jnp.where(ok, new, old), y1, y0)
+        return y1, None, dict(y0=y0, y1=y1), solver_state, result
+
+    def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
+        """`(solver_state, result)` after a step's own checks (none here; see
+        `ImplicitMidpoint`)."""
+        return solver_state, result
+
     def _tolerances(self, dtype):
         """`(rtol, atol, newton_rtol, newton_atol)`, defaults from the precision: sqrt(eps)
         (3.5e-4 in float32, 1.5e-8 in float64), Newton's `atol` 1e-3 of that (m/s)."""
@@ -119,11 +139,6 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         pick = lambda value, default: default if value is None else value
         return (pick(self.rtol, tol), pick(self.atol, pick(self.rtol, tol)), pick(self.newton_rtol, tol),
                 pick(self.newton_atol, 1e-3 * tol))
-
-    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        del solver_state, made_jump
-        y1, result = _step(self, field_of(terms, self), t0, t1, y0, args)
-        return y1, None, dict(y0=y0, y1=y1), None, result
 
     def _coarse(self, lin, m, mask, h, d, reverse=False):
         """The two-level preconditioner's coarse correction, or `None` (Jacobi's alone); with
@@ -188,17 +203,31 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         dv, failed = solve((h * f0 - self.theta * h * h * lin.stiffness_mv(v0)) * mask)
         return dv, failed, solve, coarse
 
+    def _residual(self, field, dv, x0, v0, m, mask, mass, h, t):
+        """The θ-method's residual `M Δv - h f(x_θ, v_θ)` (N·s) `(N, d)` at `dv`."""
+        vt = v0 + self.theta * dv
+        return mass * dv - h * field.total_force(x0 + self.theta * h * vt, vt, m, mask[:, 0], t)
+
+    def _rounding_floor(self, lin, f0, x0, v0, mask, diagonal, h):
+        """The Δv error (m/s, an RMS) that rounding of the forces implies: they are evaluated at
+        positions and velocities known to a relative eps, an error of about
+        eps (|x| K_ii + |v| D_ii + |f_i|) per component (N), h/(M + θh D_ii + θ²h² K_ii) of it in
+        Δv. No step is resolved below 10x that."""
+        stiff, damp = lin.diagonal(0.0, 1.0, x0), lin.diagonal(1.0, 0.0, x0)
+        eps = jnp.finfo(x0.dtype).eps
+        force_error = eps * (jnp.max(jnp.abs(x0)) * stiff + jnp.max(jnp.abs(v0)) * damp + jnp.abs(f0))
+        return jax.lax.stop_gradient(10 * optx.rms_norm(mask * h * force_error / diagonal))
+
     def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
-        theta = self.theta
-        # Baraff–Witkin's linearised step, then simplified-Newton corrections with the same matrix.
+        """`(Δv, cg_failed)`: Baraff–Witkin's linearised step, then simplified-Newton
+        corrections with the same matrix."""
         dv, failed, solve, _ = self._first_solve(f0, lin, diagonal, v0, m, mask, h)
         iterations = self.default_iterations if self.iterations is None else self.iterations
         for _ in range(iterations - 1):
-            vt = v0 + theta * dv
-            residual = mass * dv - h * field.total_force(x0 + theta * h * vt, vt, m, mask[:, 0], t)
+            residual = self._residual(field, dv, x0, v0, m, mask, mass, h, t)
             delta, failed_now = solve(-residual * mask)
             dv, failed = dv + delta, failed | failed_now
-        return dv, _failed_if(failed)
+        return dv, failed
 
     def _newton(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, guess):
         theta = self.theta
@@ -214,17 +243,11 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             return jacobi * mask * (dv - h * f / m[:, None]) + (1 - mask) * dv
 
         _, _, rtol, atol = self._tolerances(x0.dtype)
-        # No Δv is resolved below the rounding of the forces it balances: they are evaluated at
-        # positions and velocities known to a relative eps, an error of about
-        # eps (|x| K_ii + |v| D_ii + |f_i|) per component (N), h/m_i of it in the residual.
-        # The default tolerance is at least 10x that (as Δv): in float32 it binds on stiff
-        # systems, in float64 not. A tolerance the caller chose is kept as it is.
+        # No Δv is resolved below the rounding of the forces it balances (`_rounding_floor`): in
+        # float32 that binds on stiff systems, in float64 not. A tolerance the caller chose is
+        # kept as it is.
         if self.newton_atol is None:
-            stiff, damp = lin.diagonal(0.0, 1.0, x0), lin.diagonal(1.0, 0.0, x0)
-            eps = jnp.finfo(x0.dtype).eps
-            force_error = eps * (jnp.max(jnp.abs(x0)) * stiff + jnp.max(jnp.abs(v0)) * damp + jnp.abs(f0))
-            floor = 10 * optx.rms_norm(mask * jacobi * h * force_error / mass)
-            atol = jax.lax.stop_gradient(jnp.maximum(atol, floor))
+            atol = jnp.maximum(atol, self._rounding_floor(lin, f0, x0, v0, mask, diagonal, h))
         # (The implicit adjoint's solves have cotangents or tangents of any size for right-hand
         # sides: `Relative` makes its tolerances relative to them.)
         gmres = lx.GMRES(rtol=rtol, atol=atol, norm=optx.rms_norm)
@@ -232,7 +255,9 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         sol = optx.root_find(residual, newton, jax.lax.stop_gradient(guess), args=(field, x0, v0, m, mask, h, t),
                              max_steps=self.max_newton_steps, throw=False,
                              adjoint=optx.ImplicitAdjoint(linear_solver=Relative(gmres)))
-        return sol.value * mask, _failed_if(sol.result != optx.RESULTS.successful)
+        failed = sol.result != optx.RESULTS.successful
+        return sol.value * mask, diffrax.RESULTS.where(failed, diffrax.RESULTS.nonlinear_max_steps_reached,
+                                                       diffrax.RESULTS.successful)
 
 
 # One compiled-program boundary per step: diffrax traces a step several times (to find which
@@ -251,11 +276,12 @@ def _step(solver, field, t0, t1, y0, args):
     if field.reverse_mode and iterations == 1 and not solver.newton:
         arrays, static = eqx.partition(field, eqx.is_array)
         dv, failed = _one_solve(solver, static, arrays, x0, v0, m, mask, h, t)
-        return (x0 + h * (v0 + theta * dv), v0 + dv), _failed_if(failed)
+        return (x0 + h * (v0 + theta * dv), v0 + dv), _step_result(failed, jnp.zeros((), bool))
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
     diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
-    dv, result = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
+    dv, failed = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
+    result = _step_result(failed, jnp.zeros((), bool))
     if solver.newton:
         dv, newton_result = solver._newton(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, dv)
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
@@ -338,10 +364,15 @@ def _one_solve_bwd(solver, static, residuals, cotangents):
 _one_solve.defvjp(_one_solve_fwd, _one_solve_bwd)
 
 
-def _failed_if(failed) -> diffrax.RESULTS:
-    # One code for an implicit step whose linear or nonlinear solve did not converge (lineax's
-    # own `max_steps_reached` would read as the solve's whole step budget).
-    return diffrax.RESULTS.where(failed, diffrax.RESULTS.nonlinear_max_steps_reached, diffrax.RESULTS.successful)
+def _step_result(cg_failed, gained) -> diffrax.RESULTS:
+    """The step's result: `breakdown` where a conjugate-gradient solve broke down or did not
+    converge within `max_cg_steps` (lineax's own `max_steps_reached` would read as the whole
+    solve's step budget), else `nonlinear_divergence` where the step raised the energy beyond
+    what the forces can supply (`ImplicitMidpoint.energy_rtol`). Newton's own failure
+    (`newton=True`) is
+    `nonlinear_max_steps_reached`."""
+    result = diffrax.RESULTS.where(gained, diffrax.RESULTS.nonlinear_divergence, diffrax.RESULTS.successful)
+    return diffrax.RESULTS.where(cg_failed, diffrax.RESULTS.breakdown, result)
 
 
 class ImplicitEuler(AbstractImplicitSolver):
@@ -361,6 +392,10 @@ class ImplicitEuler(AbstractImplicitSolver):
         the dtype: `3.5e-4` in float32 (tighter stagnates in float32 rounding), `1.5e-8` in
         float64.
     - `max_cg_steps`: conjugate-gradient iterations a step before the step fails. Default 1000.
+    - `iterations`: linear solves a step with the same matrix: the linearised step, then
+        `iterations - 1` simplified-Newton corrections $M\,\delta = -(M\,\Delta v - h f(x_\theta,
+        v_\theta))$ towards the θ-method's equations. Default 1 here (Baraff–Witkin's step), 2
+        for [`jaxparticles.ImplicitMidpoint`][].
     - `two_level`: the two-level preconditioner (a coarse correction on blocks of the grid, see
         `jaxparticles._preconditioner`) for systems whose particles a grid interaction lays
         out: `True` always, `False` never (Jacobi's alone), `None` (default) from 2048
@@ -368,9 +403,10 @@ class ImplicitEuler(AbstractImplicitSolver):
         a reverse pass (one solve a step) from 1024 on.
     - `newton`: iterate to the exact implicit step. Default `False`.
     - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$
-        and on the Jacobi-scaled residual. Defaults `sqrt(eps)`, and `1e-3 sqrt(eps)` m/s or 10x
-        the $\Delta v$ error that rounding of the forces implies, whichever is larger (the
-        latter binds in float32 on stiff systems, where Newton could not finish otherwise).
+        and on the Jacobi-scaled residual. Defaults `sqrt(eps)`, and `1e-3 sqrt(eps)` m/s or the
+        rounding floor, whichever is larger: 10x the $\Delta v$ error that rounding of the
+        forces implies, $10\,h\,\epsilon\,(|x| K_{ii} + |v| D_{ii} + |f_i|)/(M + \theta h D_{ii}
+        + \theta^2 h^2 K_{ii})$ as an RMS (it binds in float32 on stiff systems).
     - `max_newton_steps`: Newton iterations before the step fails. Default 16.
     """
 
@@ -387,15 +423,69 @@ class ImplicitMidpoint(AbstractImplicitSolver):
     Stiff modes it cannot resolve ($\omega h \gg 1$) are kept, not damped: they oscillate at a
     wrong (aliased) frequency with their amplitude.
 
-    The default linearised step is the one-stage Rosenbrock method with $\gamma = 1/2$: second
-    order where the linearisation is the exact Jacobian (no projected pair, no direct force,
-    no position-dependent dissipation), first order otherwise. `newton=True` solves the
-    nonlinear equations: the implicit midpoint rule itself, second order always. Arguments as
-    for [`jaxparticles.ImplicitEuler`][].
+    By default two linear solves a step with one matrix: the linearised step, then one
+    simplified-Newton correction. That is second order where the linearisation is the exact
+    Jacobian (no projected pair, no direct force, no position-dependent dissipation), first
+    order otherwise; `newton=True` solves the nonlinear
+    equations: the implicit midpoint rule itself, second order always.
+
+    The midpoint rule conserves energy (up to its error) where backward Euler dissipates it, so
+    its steps are checked against the energy: a step fails (`diffrax.RESULTS.nonlinear_divergence`,
+    the state left at the last good step) when the kinetic plus potential energy after it exceeds
+    the solve's initial energy by more than what the forces can have supplied — the work
+    $h\,|F\cdot v|$ of the direct forces at each step's midpoint and each potential's own change
+    in time, summed — plus `energy_rtol` times the energies' size (the initial and current
+    kinetic energies and magnitudes of the potential energies) and a rounding floor. Where stiff
+    contact starts within a step the corrections diverge and the energy grows without bound;
+    such a run is reported, not returned as motion — use [`jaxparticles.ImplicitEuler`][] or a
+    smaller `dt` there.
+
+    **Arguments:** as for [`jaxparticles.ImplicitEuler`][] (its `iterations` default 2 here),
+    and
+
+    - `energy_rtol`: the energy check's tolerance, relative to the energies' size. Default 0.5
+        (the solvers guide says why).
     """
 
     theta: ClassVar[float] = 0.5
     default_iterations: ClassVar[int] = 2
 
+    energy_rtol: float = 0.5
+
+    def __check_init__(self):
+        if isinstance(self.energy_rtol, (int, float)) and not self.energy_rtol > 0:
+            raise ValueError(f"ImplicitMidpoint.energy_rtol: expected a tolerance > 0, got {self.energy_rtol!r}")
+
     def order(self, terms):
         return 2
+
+    def init(self, terms, t0, t1, y0, args):
+        # The energy budget: the initial energy (J) and its size, and the energy supplied so far.
+        field = field_of(terms, self)
+        x0, v0 = y0
+        m, free = args
+        u0 = field.potential_energy(x0, m, t0)
+        k0 = _kinetic(v0, m, free)
+        zero = jnp.zeros((), x0.dtype)
+        return jax.lax.stop_gradient((k0 + u0, k0 + jnp.abs(u0))), zero
+
+    def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
+        (e_start, size_start), supplied = solver_state
+        (x0, v0), (x1, v1) = y0, jax.lax.stop_gradient(y1)
+        m, free = args
+        h = t1 - t0
+        xm, vm = 0.5 * (x0 + x1), 0.5 * (v0 + v1)
+        u_then, u1 = field.potential_energy(x1, m, t0), field.potential_energy(x1, m, t1)
+        supplied = supplied + h * jnp.abs(field.direct_power(xm, vm, m, t0 + 0.5 * h)) + jnp.abs(u1 - u_then)
+        k1 = _kinetic(v1, m, free)
+        size = size_start + k1 + jnp.abs(u1)
+        floor = 1e3 * jnp.finfo(x1.dtype).eps * size
+        gained = (k1 + u1) - e_start - supplied > self.energy_rtol * size + floor
+        ok = result == diffrax.RESULTS.successful
+        result = diffrax.RESULTS.where(ok & gained, diffrax.RESULTS.nonlinear_divergence, result)
+        return ((e_start, size_start), jax.lax.stop_gradient(supplied)), result
+
+
+def _kinetic(v, m, free):
+    """The free particles' kinetic energy (J)."""
+    return 0.5 * jnp.sum(jnp.asarray(free, v.dtype) * m * jnp.sum(v * v, axis=-1))
