@@ -203,6 +203,7 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
         solver = SymplecticEuler()  # (the hard step replaces it; kept for the checks below)
     if solver is None:
         solver = diffrax.Tsit5() if exact else SymplecticEuler()
+    given_controller = controller
     if controller is None:
         controller = diffrax.PIDController(rtol=1e-8, atol=1e-8) if exact else diffrax.ConstantStepSize()
     if not isinstance(controller, diffrax.AbstractStepSizeController):
@@ -218,7 +219,15 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
             "the adjoint its own solver: diffrax.BacksolveAdjoint(solver=diffrax.Tsit5())"
         )
     fixed = isinstance(controller, diffrax.ConstantStepSize)
-    if isinstance(solver, AbstractPartitionedSolver) and not isinstance(controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
+    partitioned = isinstance(solver, AbstractPartitionedSolver)
+    if partitioned and exact and given_controller is None:
+        raise ValueError(
+            f"simulate: contact=ExactImpacts() locates impacts with an adaptive step size by default, but "
+            f"{type(solver).__name__} takes fixed steps (it has no error estimate); use an adaptive diffrax solver "
+            "(the default, diffrax.Tsit5()), or pass stepsize_controller=diffrax.ConstantStepSize() to locate "
+            "impacts within fixed steps (to first order in dt)"
+        )
+    if partitioned and not isinstance(controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
         raise ValueError(
             f"simulate: {type(solver).__name__} takes fixed steps (it has no error estimate); use the "
             "default constant step size, or an adaptive diffrax solver such as diffrax.Tsit5() with "

@@ -5,12 +5,11 @@ import sys
 import jax
 import pytest
 
-# Most of the suite's time is XLA compiling many small programs once each. The tests check
-# physics (values, derivatives, errors), not generated code, so they compile with XLA's cheap
-# backend settings (backend optimisation level 0, LLVM without its expensive passes; the HLO
-# passes still run, so the programs compute the same operations): about a
-# sixth less time. The benchmarks in benchmarks/ time the default settings users get.
-jax.config.update("jax_disable_most_optimizations", True)
+# Most of the suite's time is XLA compiling many small programs once each. The tests compile
+# with XLA's default optimisation level: with `jax_disable_most_optimizations` together with the
+# elemental emitters below, XLA:CPU computed a wrong result for a chunked solve with projected
+# hard constraints (`tests/test_solver_matrix.py`'s rebuild rows, 0.4 m off after two chunks),
+# where the default settings, and eager evaluation, agree with the unchunked solve.
 # XLA:CPU's elemental emitters compile these many small programs faster than its fusion emitters
 # (the same operations, differently generated loops; the suite takes about a third less time).
 # XLA reads the flag when the backend starts, which is after this file is imported.
