@@ -16,6 +16,7 @@ formed densely, or solved by least squares on its factor $J W^{1/2}$; $\dot J \d
 second directional derivative of $C$ along $\dot x$ (nested `jax.jvp`).
 """
 
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -143,6 +144,29 @@ class HardConstraint(eqx.Module):
             raise ValueError(f"HardConstraint.indices: constraint {i} (particles {rows[i].tolist()}) involves only "
                              f"pinned particles and does not hold (|c| = {float(np.max(np.abs(c[i]))):.3g}): "
                              "nothing can move to satisfy it")
+
+    def warn_if_violated(self, x, v, index: int = 0) -> None:
+        r"""With concrete positions and velocities `(N, d)` (and concrete parameters), warn
+        (`UserWarning`) when `c` or `ċ` is far from 0 at the start — beyond sqrt(eps) of the
+        positions' (or velocities') scale — saying how far: the multipliers hold
+        $\ddot c = -k_s c - k_d \dot c$, so such a start is pulled onto the constraint over
+        about `1/sqrt(ks)` seconds, or snapped onto it by the first projected step."""
+        xs, vs = concrete(x), concrete(v)
+        if xs is None or vs is None or any(concrete(leaf) is None for leaf in jax.tree_util.tree_leaves(self.fn)):
+            return
+        with jax.ensure_compile_time_eval():  # (evaluated now, also while a `jit` traces)
+            c, c_dot = jax.jvp(self.values, (jnp.asarray(xs),), (jnp.asarray(vs),))
+            c, c_dot = np.asarray(c), np.asarray(c_dot)
+        eps = np.sqrt(np.finfo(xs.dtype).eps)
+        far_c = float(np.max(np.abs(c))) if c.size else 0.0
+        far_v = float(np.max(np.abs(c_dot))) if c.size else 0.0
+        tol_c, tol_v = eps * (1.0 + float(np.max(np.abs(xs)))), eps * (1.0 + float(np.max(np.abs(vs))))
+        if far_c > tol_c or far_v > tol_v:
+            warnings.warn(f"HardConstraint {index} does not hold at the start: max |c| = {far_c:.3g}, "
+                          f"max |dc/dt| = {far_v:.3g} (tolerances {tol_c:.2g}, {tol_v:.2g}). Its multipliers pull it "
+                          "onto c = 0 over about 1/sqrt(stiffness) s; a projected step (simulate's default with "
+                          "fixed steps) snaps it there at once. Start the particles on the constraint to "
+                          "simulate it from the state given.", UserWarning, stacklevel=5)
 
     def values(self, x: Float[Array, "N d"]) -> Float[Array, "..."]:
         """`c` of every constraint at positions `x`: `fn`'s output, with a leading `(M,)` axis for

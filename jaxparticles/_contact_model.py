@@ -64,7 +64,8 @@ class ExactImpacts(AbstractContactModel):
         `optimistix.Newton` with tolerances 1e-10 (float64) or 1e-5 (float32).
 
     With this model `simulate`'s default solver is `diffrax.Tsit5()` and its default controller
-    `diffrax.PIDController(rtol=1e-8, atol=1e-8)`. With [`jaxparticles.HardConstraint`][]s an
+    `diffrax.PIDController` with `rtol = atol = 1e-8` in float64 and `1e-5` in float32 (a
+    float32 state cannot be held to 1e-8). With [`jaxparticles.HardConstraint`][]s an
     impact also applies the constraints' impulses, solved with the impact's (a body of rods
     bounces as a rigid body, by Newton's impact law at its contact point).
     """

@@ -55,7 +55,8 @@ def _fields(traj, system, particles) -> dict:
 def export_npz(path, traj, system=None, particles=None) -> pathlib.Path:
     """Write `traj` to a NumPy `.npz` archive `path`; returns the path.
 
-    Arrays: `t` `(T,)` (s), `x` and `v` `(T, N, d)` (m, m/s), `speed` `(T, N)` (m/s); with
+    Arrays (the archive's keys): `t` `(T,)` (s), `x` and `velocity` `(T, N, d)` (m, m/s),
+    `speed` `(T, N)` (m/s); with
     `system`, `links` `(S, 2)` (springs and two-particle constraints, see
     [`jaxparticles.links`][]); with `particles` (the initial state: masses and pins) also `m`
     `(N,)` (kg) and `pinned` `(N,)`; with both, `force` `(T, N, d)` (N, the applied force at

@@ -35,7 +35,13 @@ def trainable(model, where: Callable) -> object:
 
 class FitResult(eqx.Module):
     """What `fit` returns: the fitted `model`, the `losses` `(steps,)` (the loss before each
-    step), and `history`: the trained leaves before each step, stacked along a new first axis."""
+    step), and `history`: the trained leaves before each step, stacked along a new first axis.
+
+    `history` is shaped like the model, with `None` at every leaf that was not trained; read
+    it with the same `where` the fit was given: `where(result.history)` is the trained leaves
+    (one array, or a tuple of them), each with a leading `(steps,)` axis, e.g.
+    `stiffness, damping = where(result.history)` and `stiffness[k]` the stiffness before step
+    `k`."""
 
     model: object
     losses: Float[Array, " steps"]
@@ -82,6 +88,7 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         raise ValueError(f"fit: steps must be a positive integer, got {steps!r}")
     spec = trainable(model, where)
     params, static = eqx.partition(model, spec)
+    _check_floating(params)
     if positive:
         _check_positive(params)
     to_model = (lambda th: eqx.combine(jtu.tree_map(jnp.exp, th), static)) if positive else (lambda th: eqx.combine(th, static))
@@ -215,6 +222,17 @@ def _leaf_name(path) -> str:
     # `System` keeps its parts in `_forces`/`_colliders`/`_constraints`, read without the underscore.
     return (jtu.keystr(path).replace("._forces", ".forces").replace("._colliders", ".colliders")
             .replace("._constraints", ".constraints"))
+
+
+def _check_floating(params):
+    """Every trained leaf must be a floating-point array: an optimiser's steps are real numbers,
+    and an integer leaf (an index array, a count) has no gradient."""
+    for path, leaf in jtu.tree_flatten_with_path(params)[0]:
+        dtype = jnp.result_type(leaf)
+        if not jnp.issubdtype(dtype, jnp.inexact):
+            raise ValueError(f"fit: where picks the leaf model{_leaf_name(path)} of dtype {dtype}; integer (and boolean) "
+                             "leaves cannot be trained (no gradient flows to them): pick float leaves, such as a "
+                             "stiffness, a damping or the masses")
 
 
 def _check_positive(params) -> None:

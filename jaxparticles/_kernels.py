@@ -8,7 +8,7 @@ separation `l = x_i - x_j` and relative velocity `l_dot = v_i - v_j`. Its force 
 2. one addition of those per-pair values into the particles (`f_i -= g`, `f_j += g`).
 
 `jax.grad` of the summed energy of `x[pairs]` gives the same numbers, but transposes the gather
-into a row scatter, which on XLA:CPU is several times slower. The reverse-mode rules below
+into a row scatter, which is slower on XLA:CPU (the benchmarks page measures it). The reverse-mode rules below
 (`jax.custom_vjp`) organise the backward pass the same way: the force's cotangent is gathered
 at each pair's ends, pulled back through the pair's own gradient with `jax.vjp`, and added into
 the particles like the force. A `custom_vjp` has no forward mode, so these rules are used only
@@ -135,7 +135,7 @@ def pair_local_vjp(local, arrays, static, x, v, t, c_local):
     (`g.separations`), for the cotangent `c_local` of its output: the cotangents of
     `(arrays, x, v, t)`. Pulled back through `local` with `jax.vjp`, then added into the
     particles like a force (`add_to_particles`), not by the transpose of the gather (a row
-    scatter, several times slower on XLA:CPU)."""
+    scatter, slower on XLA:CPU)."""
     g = eqx.combine(arrays, static)
     of_arrays = lambda arrays, l, l_dot, t: local(eqx.combine(arrays, static), l, l_dot, t)
     _, pullback = jax.vjp(of_arrays, arrays, g.separations(x), g.separations(v), t)

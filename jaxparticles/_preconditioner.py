@@ -41,8 +41,9 @@ from jaxtyping import Array, Float
 
 from ._grid import grid_region
 
-# About this many aggregates: the coarse matrix is then at most (G d)^2 = 192^2 floats in 3-d,
-# factorised in well under a millisecond, while each aggregate still spans many particles.
+# About this many aggregates: the coarse matrix is then at most (G d)^2 = 192^2 floats in 3-d, a
+# dense factorisation that is small next to a step's iterations (the solvers guide times it), while
+# each aggregate still spans many particles.
 COARSE_GROUPS = 64
 
 

@@ -128,7 +128,12 @@ def load(path, like):
     with open(path, "rb") as f:
         header = _read_header(f, path)
         _compare(header, expected, path)
-        return eqx.tree_deserialise_leaves(f, like)
+        try:
+            return eqx.tree_deserialise_leaves(f, like)
+        except Exception as e:  # a file cut short (an interrupted copy) or damaged after its header
+            raise ValueError(f"load: {path} is truncated or damaged: its header describes "
+                             f"{len(header['leaves'])} leaves, but their data could not be read "
+                             f"({type(e).__name__})") from None
 
 
 def _compare(header: dict, expected: dict, path) -> None:
@@ -143,6 +148,10 @@ def _compare(header: dict, expected: dict, path) -> None:
                 hint = "; enable float64 before building `like` to load it"
             raise ValueError(f"{who} holds {_describe(a)} at {a['path'] or 'the root'}, `like` {_describe(b)}{hint}")
     if len(saved) != len(wanted):
-        raise ValueError(f"{who} holds {len(saved)} leaves, `like` {len(wanted)}")
+        k = min(len(saved), len(wanted))
+        first = (f"the file's leaf {k} at {saved[k]['path'] or 'the root'} ({_describe(saved[k])}) is not in `like`"
+                 if len(saved) > k else
+                 f"`like`'s leaf {k} at {wanted[k]['path'] or 'the root'} ({_describe(wanted[k])}) is not in the file")
+        raise ValueError(f"{who} holds {len(saved)} leaves, `like` {len(wanted)}: {first}")
     if header["nodes"] != expected["nodes"]:
         raise ValueError(f"{who} holds a tree of nodes {header['nodes']}, `like` is {expected['nodes']}")

@@ -204,8 +204,12 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
     if solver is None:
         solver = diffrax.Tsit5() if exact else SymplecticEuler()
     given_controller = controller
-    if controller is None:
-        controller = diffrax.PIDController(rtol=1e-8, atol=1e-8) if exact else diffrax.ConstantStepSize()
+    if controller is None and exact:
+        # Step-size tolerances the state's precision can meet: float32 carries ~7 digits.
+        tol = _exact_step_tolerance(jnp.result_type(particles.x))
+        controller = diffrax.PIDController(rtol=tol, atol=tol)
+    elif controller is None:
+        controller = diffrax.ConstantStepSize()
     if not isinstance(controller, diffrax.AbstractStepSizeController):
         raise ValueError(f"simulate: stepsize_controller must be a diffrax.AbstractStepSizeController, got {type(controller).__name__}")
     given_adjoint = adjoint is not None
@@ -247,6 +251,8 @@ def _setup(system, particles, t0, t1, dt, solver, saveat, controller, adjoint, m
         raise ValueError(f"simulate: max_steps must be a positive integer, got {max_steps!r}")
 
     x0 = system.check(particles)
+    for i, h in enumerate(system.constraints):
+        h.warn_if_violated(particles.x, particles.v, i)
     neighbors = bool(_neighbor_lists(system))
     n = _fixed_step_count(fixed, t0_, t1_, dt_)
     if rebuild_every is not None:
@@ -292,6 +298,12 @@ def _energies_taken_as_they_are(system) -> tuple[str, ...]:
     convex = (Gravity, MouseSpring, AbstractCollider, AbstractPairInteraction, AbstractGridInteraction)
     names = [type(f).__name__ for f in system.forces if isinstance(f, AbstractPotential) and not isinstance(f, convex)]
     return tuple(dict.fromkeys(names))
+
+
+def _exact_step_tolerance(dtype) -> float:
+    """The default step-size controller's rtol and atol between exact impacts: 1e-8 in float64,
+    1e-5 in float32 (about 80 eps: a float32 state cannot be held to 1e-8)."""
+    return 1e-8 if jnp.dtype(dtype) == jnp.float64 else 1e-5
 
 
 def _contact_model(contact, solver):

@@ -1,10 +1,11 @@
 r"""The phase-space vector field $(\dot x, \dot v) = (v, f/m)$: the one place forces are derived.
 
 `derive_force` sums what the force objects declare (energies, dissipations, direct forces) into
-$f = -\partial U/\partial x - \partial D/\partial v + F_\text{direct}$; `linearise` gives an implicit
-step its positive semi-definite stiffness and damping; `VectorField` holds a prepared system's
-forces and hard constraints (one `ConstraintSet`) and evaluates them, each evaluation compiled as one program. The solvers and
-[`jaxparticles.System`][] both import this module; it imports neither.
+$f = -\partial U/\partial x - \partial D/\partial v + F_\text{direct}$; `linearise` gives an
+implicit step its positive semi-definite stiffness and damping; `VectorField` holds a prepared
+system's forces and hard constraints (one `ConstraintSet`) and evaluates them, each evaluation
+compiled as one program. The solvers and [`jaxparticles.System`][] both import this module; it
+imports neither.
 """
 
 import diffrax

@@ -49,7 +49,7 @@ def configure() -> str:
         if jax.default_backend() == "cpu":
             warnings.warn(
                 "jaxparticles was imported after JAX started its CPU backend, so XLA:CPU's YNNPACK "
-                "fusions stay on (about 2x slower for particle systems on jaxlib 0.10). Import "
+                "fusions stay on (slower for particle systems; the speed guide measures it). Import "
                 f"jaxparticles before running any JAX code, or set XLA_FLAGS={FLAG} yourself.",
                 stacklevel=3,
             )

@@ -85,7 +85,8 @@ def cloth(
 
     `layout="grid"` declares the regular grid: the springs are one
     [`jaxparticles.GridSprings`][] of shape `(ny, nx)` instead of `Springs` — the same energy and
-    forces, evaluated as a stencil of shifted slices (no gather/scatter; several times faster).
+    forces, evaluated as a stencil of shifted slices (no gather/scatter; faster on CPU, as the
+    benchmarks page measures).
     """
     if nx < 2 or ny < 2:
         raise ValueError(f"cloth: nx and ny must be >= 2, got {nx}, {ny}")

@@ -202,6 +202,15 @@ def test_loading_into_another_structure_is_a_value_error(tmp_path):
     (tmp_path / "x.jpt").write_bytes(b"not a tree")
     with pytest.raises(ValueError, match="not a file written by jaxparticles.save"):
         jp.load(tmp_path / "x.jpt", p)
+    # A file cut short after its header (an interrupted copy) names the file, not equinox's error.
+    whole = (tmp_path / "p.jpt").read_bytes()
+    (tmp_path / "cut.jpt").write_bytes(whole[:-40])
+    with pytest.raises(ValueError, match=r"cut.jpt is truncated or damaged"):
+        jp.load(tmp_path / "cut.jpt", p)
+    # A `like` with a force more names the first leaf that differs.
+    with pytest.raises(ValueError, match=r"has leaf \d+ at ._colliders\[0\].point, `like` at ._forces\[2\].k"):
+        jp.load(tmp_path / "s.jpt", jp.System(list(system.forces) + [jp.Drag(0.1)], system.colliders,
+                                              constraints=system.constraints))
 
 
 # --- resumable fits ------------------------------------------------------------------------------
@@ -323,6 +332,9 @@ def test_2d_vtk_points_get_a_zero_z_and_npz_export_reads_back_as_observations(tm
     np.testing.assert_array_equal(mesh.points[:, 2], 0.0)
     path = jp.export_npz(tmp_path / "rope", traj, system, p)
     data = np.load(path)
+    # The keys export_npz's docstring names, and no others.
+    assert set(data.files) == {"t", "x", "velocity", "speed", "links", "m", "pinned", "force"}
+    np.testing.assert_array_equal(data["velocity"], traj.v)
     np.testing.assert_array_equal(data["x"], traj.x)
     np.testing.assert_array_equal(data["links"], system.forces[1].pairs)
     q = jp.Particles(traj.x[2], traj.v[2], p.m, p.pinned)

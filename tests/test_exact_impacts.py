@@ -74,3 +74,14 @@ def test_more_impacts_than_allowed_is_an_error():
 def test_exact_model_needs_colliders():
     with pytest.raises(ValueError, match="colliders"):
         jp.simulate_exact(jp.System([jp.Gravity(jnp.array([0.0, -G]))]), jp.Particles(jnp.zeros((1, 2))), t1=1.0)
+
+
+def test_float32_impacts_use_tolerances_float32_can_meet():
+    # In float32 the default controller's tolerances are 1e-5 (a float32 state cannot be held to
+    # 1e-8): the drop from 1 m and its three bounces are located to float32's precision, in a
+    # modest number of steps.
+    h, kr = 1.0, 0.7
+    traj = _run(jnp.float32(h), jnp.float32(kr), g=jnp.float32(G), max_impacts=8, throw=False)
+    assert traj.x.dtype == jnp.float32
+    np.testing.assert_allclose(traj.impacts[:4], _impact_times(h, kr, G, 4), rtol=1e-5)
+    assert int(traj.num_steps) < 500

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 import jaxparticles as jp
 
@@ -105,3 +106,10 @@ def test_line_search_treats_non_finite_losses_and_gradients_as_outside_the_domai
         assert np.all(np.isfinite(losses)) and np.all(np.diff(losses) <= 0)
         np.testing.assert_allclose(result.model, [3.0], atol=1e-5)
         np.testing.assert_allclose(losses[-1], 49.0, rtol=1e-5)
+
+
+def test_training_an_integer_leaf_is_a_value_error_saying_so():
+    # The springs' pair indices are integers: no gradient reaches them, no optimiser steps them.
+    p, system = jp.scenes.rope(n=4)
+    with pytest.raises(ValueError, match=r"model.forces\[1\].pairs of dtype int32; integer .* cannot be trained"):
+        jp.fit(lambda s: jnp.sum(s.force(p) ** 2), system, lambda s: s.forces[1].pairs, steps=1)

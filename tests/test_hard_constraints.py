@@ -3,6 +3,8 @@ double pendulum against scipy on its Lagrangian equations in the two angles, a b
 stiff springs converging to rigid rods, redundant constraints, gradients against finite
 differences, and bad input."""
 
+import warnings
+
 import diffrax
 import equinox as eqx
 import jax
@@ -571,6 +573,11 @@ def test_bad_constraints_raise_value_errors_naming_the_field():
         with pytest.raises(ValueError, match=message):
             system = jp.System([gravity], constraints=[build()])
             system.force(particles)
+    # A Distance's length is a scalar or one per row; any other shape names the field.
+    for indices, r, want in (([[0, 1], [1, 2]], jnp.ones(3), r"a scalar or one per row, \(2,\)"), ([0, 1], jnp.ones(2), "one constraint, so a scalar")):
+        for cls, args in ((jp.HardConstraint, ()), (jp.Constraint, (10.0,))):
+            with pytest.raises(ValueError, match=f"{cls.__name__}.fn: Distance.r has shape .*expected {want}"):
+                cls(jp.Distance(r), indices, *args)
     with pytest.raises(ValueError, match=r"System.constraints\[0\]"):
         jp.System([gravity], constraints=[jp.Constraint(jp.Distance(1.0), jnp.array([0, 1]), 10.0)])
     with pytest.raises(ValueError, match="System.constraint_solver"):
@@ -591,3 +598,37 @@ def test_an_unconverged_multiplier_solve_is_a_failure_raised_or_returned():
         jax.jit(lambda s: jp.simulate(s, p, t1=0.1, dt=1e-3, solver=jp.VelocityVerlet()).x)(system).block_until_ready()
     traj = jp.simulate(system, p, t1=0.1, dt=1e-3, solver=jp.VelocityVerlet(), throw=False)
     assert traj.result == diffrax.RESULTS.nonfinite
+
+
+def test_one_length_per_row_holds_each_rod_at_its_own_length():
+    # One HardConstraint of two rods of different lengths, Distance(r) with r (2,) like Springs'
+    # rest lengths: each rod holds its own length (not their mean), and the penalty Constraint
+    # with the same per-row lengths has the energy of the two constraints written separately.
+    lengths = jnp.array([0.985, 0.721])
+    x = jnp.array([[0.0, 0.0], [0.985, 0.0], [0.985, -0.721]])
+    p = jp.Particles(x, m=1.0, pinned=[0])
+    rods = jp.HardConstraint(jp.Distance(lengths), [[0, 1], [1, 2]])
+    traj = jp.simulate(jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[rods]), p, t1=1.0, dt=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(np.asarray(traj.x[-1]), axis=0), axis=1), lengths, atol=1e-6)
+    moved = x + jnp.array([[0.0, 0.0], [0.1, 0.05], [-0.2, 0.3]])
+    q = jp.Particles(moved, m=1.0)
+    both = jp.System([jp.Constraint(jp.Distance(lengths), [[0, 1], [1, 2]], 10.0)]).potential_energy(q)
+    apart = jp.System([jp.Constraint(jp.Distance(0.985), [0, 1], 10.0),
+                       jp.Constraint(jp.Distance(0.721), [1, 2], 10.0)]).potential_energy(q)
+    np.testing.assert_allclose(both, apart, rtol=1e-6)
+
+
+def test_a_start_off_the_constraint_warns_with_how_far():
+    # A bead 2 cm off its wire of radius 0.5 m, then moving across it: each warns, naming |c|
+    # and |dc/dt|; a start on the wire, moving along it, does not.
+    wire = jp.HardConstraint(lambda xs: jnp.sqrt(jnp.sum(xs[0] ** 2)) - 0.5, jnp.array([0]))
+    system = jp.System([jp.Gravity(jnp.array([0.0, -G]))], constraints=[wire])
+    off = jp.Particles(jnp.array([[0.52, 0.0]]), jnp.array([[0.0, -1.0]]), m=0.2)
+    with pytest.warns(UserWarning, match=r"max \|c\| = 0.02"):
+        jp.simulate(system, off, t1=0.01, dt=1e-3)
+    across = jp.Particles(jnp.array([[0.5, 0.0]]), jnp.array([[0.3, -1.0]]), m=0.2)
+    with pytest.warns(UserWarning, match=r"max \|dc/dt\| = 0.3"):
+        jp.simulate(system, across, t1=0.01, dt=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jp.simulate(system, jp.Particles(jnp.array([[0.5, 0.0]]), jnp.array([[0.0, -1.0]]), m=0.2), t1=0.01, dt=1e-3)

@@ -113,3 +113,21 @@ def test_no_module_imports_another_modules_private_names():
                     and node.value.id in own_modules and _private(node.attr)):
                 bad.append(f"{module}: {node.value.id}.{node.attr}")
     assert not bad, "private names used across modules:\n" + "\n".join(sorted(set(bad)))
+
+
+def test_every_public_object_has_a_docstring_of_its_own():
+    # equinox gives a Module without a docstring its signature as one ("Sphere(center, ...)"):
+    # every public class and function says what it is instead.
+    import jaxparticles as jp
+
+    missing = []
+    for name in dir(jp):
+        obj = getattr(jp, name)
+        if name.startswith("_") or not (isinstance(obj, type) or callable(obj)) or isinstance(obj, type(jp)):
+            continue
+        doc = (obj.__doc__ or "").strip()
+        if not doc or doc.startswith(f"{name}("):
+            missing.append(name)
+    assert not missing, f"no docstring: {missing}"
+    for collider in (jp.Plane, jp.Sphere, jp.Box, jp.SDF):  # the contact keywords, with units
+        assert "**Arguments:**" in collider.__doc__ and "`stiffness`" in collider.__doc__ and "N/m" in collider.__doc__

@@ -46,7 +46,7 @@ class Plane(AbstractCollider):
 
     **Arguments:** `point` `(d,)` (m), `normal` `(d,)` (nonzero; normalised here), then the
     contact keywords.
-    """ + _CONTACT_DOC
+    """
 
     point: Float[Array, " d"]
     normal_vector: Float[Array, " d"]
@@ -80,7 +80,7 @@ class Sphere(AbstractCollider):
 
     **Arguments:** `center` `(d,)` (m), `radius` (m, > 0), `inside` (default False), then contact
     parameters.
-    """ + _CONTACT_DOC
+    """
 
     center: Float[Array, " d"]
     radius: Float[Array, ""]
@@ -110,7 +110,7 @@ class Box(AbstractCollider):
     $q = |x - c| - h$, $d = |\max(q, 0)| + \min(\max_i q_i, 0)$.
 
     **Arguments:** `center` `(d,)`, `half_extents` `(d,)` (m, > 0), `inside`, contact parameters.
-    """ + _CONTACT_DOC
+    """
 
     center: Float[Array, " d"]
     half_extents: Float[Array, " d"]
@@ -140,7 +140,7 @@ class SDF(AbstractCollider):
     stiffness to mean N/m.
 
     **Arguments:** `fn`, then contact parameters.
-    """ + _CONTACT_DOC
+    """
 
     fn: object
     contact: Contact
@@ -158,3 +158,8 @@ class SDF(AbstractCollider):
         if d.shape != ():
             raise ValueError(f"SDF.fn: must return a scalar distance for one point, got shape {d.shape}")
         return d
+
+
+# The contact keywords, the same on every collider, in each collider's docstring.
+for _cls in (Plane, Sphere, Box, SDF,):
+    _cls.__doc__ = _cls.__doc__.rstrip() + "\n" + _CONTACT_DOC
