@@ -29,6 +29,7 @@ from jaxtyping import Array, Float, Int
 
 from ._forces.base import wrap_fn
 from ._forces.constraint import row_axes, rows_applied
+from ._preconditioner import band_preconditioner
 from ._relative import Relative
 from ._validation import as_float, as_index, check_index_range, check_scalar_or, concrete
 
@@ -39,7 +40,7 @@ DEFAULT_DAMPING = 20.0
 # matrix-free (`solver_for`).
 DENSE_LIMIT = 128
 # Conjugate gradients on constraints whose J W Jᵀ is banded this narrowly or less (a chain:
-# 1) are preconditioned by the band's own factorisation (`_band_preconditioner`).
+# 1) are preconditioned by the band's own factorisation (`jaxparticles._preconditioner.band_preconditioner`).
 BAND_LIMIT = 8
 
 
@@ -88,7 +89,7 @@ class HardConstraint(eqx.Module):
     stiffness: Float[Array, "*M"]
     damping: Float[Array, "*M"]
     # The largest row distance between two constraints that share a particle, from the indices
-    # as given (None if they were traced): what makes J W Jᵀ banded (`_band_preconditioner`).
+    # as given (None if they were traced): what makes J W Jᵀ banded (`jaxparticles._preconditioner.band_preconditioner`).
     row_band: int | None = eqx.field(static=True)
 
     def __init__(self, fn, indices, *, stiffness=DEFAULT_STIFFNESS, damping=DEFAULT_DAMPING):
@@ -259,71 +260,6 @@ def _bandwidth(constraints, shapes) -> int | None:
     return (h.row_band + 1) * each - 1
 
 
-def _band_preconditioner(matvec, n: int, b: int, dtype) -> lx.AbstractLinearOperator:
-    r"""$(L D L^\top)^{-1}$ for the `n × n` symmetric matrix of `matvec` whose half-bandwidth
-    is `b`: its band read off `2b + 1` products (with the sums of every `(2b+1)`-th unit
-    vector), factorised in `O(n b²)` (a chain's tridiagonal `J W Jᵀ`: three products and a
-    linear-time factorisation). In float64 it is about the exact inverse; in float32 its
-    assembled entries are rounded, so conjugate gradients on the matrix-free products refine
-    its solution in a few iterations. Pivots that vanish (a row without a free particle) are
-    replaced by the row's diagonal or 1, so the preconditioner is positive definite. No
-    derivative flows through it: it changes iterations, not the solution."""
-    w = 2 * b + 1
-    i = jnp.arange(n)
-    probes = jax.vmap(matvec)(jnp.stack([(i % w == r).astype(dtype) for r in range(w)]))  # (w, n)
-    # lower[i, k] = A[i, i - b + k], k = 0 .. b (k = b: the diagonal)
-    lower = jnp.stack([jnp.where(i - b + k >= 0, probes[(i - b + k) % w, i], 0.0) for k in range(b + 1)], axis=1)
-    L, D = _ldl(jax.lax.stop_gradient(lower))
-    # For Lᵀ x = z, from the last row: x_i = z_i - Σ_{t=1..b} L[i + t, i] x_{i + t}; below[i, t-1]
-    # is L[i + t, i] (once here, not in every iteration's solve).
-    later = jnp.concatenate([L, jnp.zeros((b, b), dtype)])
-    below = jnp.stack([later[1 + t:1 + t + n, b - 1 - t] for t in range(b)], axis=1) if b else None
-
-    def solve(r):
-        if b == 0:
-            return r / D
-        y = jax.lax.scan(lambda prev, row: _shift_in(prev, row[1] - jnp.dot(row[0], prev)), jnp.zeros(b, dtype),
-                         (L, r))[1]
-        x = jax.lax.scan(lambda nxt, row: _shift_out(nxt, row[1] - jnp.dot(row[0], nxt)), jnp.zeros(b, dtype),
-                         (below, y / D), reverse=True)[1]
-        return x
-
-    return lx.FunctionLinearOperator(solve, jax.ShapeDtypeStruct((n,), dtype),
-                                     (lx.symmetric_tag, lx.positive_semidefinite_tag))
-
-
-def _shift_in(window, value):
-    """The window of the last `b` values, with `value` appended; and `value`."""
-    return jnp.concatenate([window[1:], value[None]]), value
-
-
-def _shift_out(window, value):
-    """The window of the next `b` values, with `value` put first; and `value`."""
-    return jnp.concatenate([value[None], window[:-1]]), value
-
-
-def _ldl(lower):
-    """`L` (the `b` entries left of each row's diagonal, `L[i, jj] = L_{i, i-b+jj}`) and `D` of
-    the band `lower` `(n, b + 1)` (`A[i, i-b+k]`), row by row (`lax.scan`)."""
-    n, b = lower.shape[0], lower.shape[1] - 1
-    dtype = lower.dtype
-    tiny = 1e3 * jnp.finfo(dtype).eps
-
-    def row(carry, a):
-        Lw, Dw = carry  # the last b rows of L (each its own b entries) and their pivots
-        Li = jnp.zeros(b, dtype)
-        for jj in range(b):  # column j = i - b + jj
-            s = a[jj] - sum(Li[kk] * Lw[jj, kk - jj + b] * Dw[kk] for kk in range(jj))
-            Li = Li.at[jj].set(jnp.where(Dw[jj] > 0, s / jnp.where(Dw[jj] > 0, Dw[jj], 1.0), 0.0))
-        diag = a[b]
-        Di = diag - jnp.sum(Li * Li * Dw)
-        Di = jnp.where(Di > tiny * jnp.abs(diag), Di, jnp.where(diag > 0, diag, 1.0))
-        return (jnp.concatenate([Lw[1:], Li[None]]), jnp.concatenate([Dw[1:], Di[None]])), (Li, Di)
-
-    _, (L, D) = jax.lax.scan(row, (jnp.zeros((b, b), dtype), jnp.zeros(b, dtype)), lower)
-    return L, D
-
-
 def _solve(lin: _Linearised, x, w, rhs):
     """`(J W Jᵀ)⁻¹ rhs` with `J` linearised at positions `x` (a least-squares, minimum-norm
     solution for redundant constraints with a dense solver or LSMR)."""
@@ -339,7 +275,7 @@ def _solve(lin: _Linearised, x, w, rhs):
                                              jax.ShapeDtypeStruct((n,), x.dtype), tags)
     options = {}
     if lin.band is not None:
-        options["preconditioner"] = _band_preconditioner(operator.mv, n, lin.band, x.dtype)
+        options["preconditioner"] = band_preconditioner(operator.mv, n, lin.band, x.dtype)
     return _scaled_solve(operator, rhs, lin.solver, options)
 
 
