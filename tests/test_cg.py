@@ -155,7 +155,11 @@ def test_a_solve_at_the_rounding_floor_succeeds_with_the_backward_error_of_its_p
     assert backward_error < solver.rounding * float(np.finfo(np.float32).eps)
     # The transposed solve of a reverse pass gets the same floor (without it, it would raise):
     # grad of b · A(θ)⁻¹ b with A(θ) = θ A at θ = 1 is -λ · A y with λ = A⁻ᵀ b, the same system
-    # as y's, so -y · A y.
+    # as y's, so -y · A y. At the floor that is known only as well as the forward solve's
+    # residual allows: -y · A y and -b · y, the same gradient from y (b = A y exactly), differ
+    # by it. The reverse pass's gradient lies within twice that spread.
     value = lambda theta: jnp.dot(b, lx.linear_solve(lx.MatrixLinearOperator(theta * A, PSD), b, solver,
                                                      options=floor).value)
-    np.testing.assert_allclose(jax.jit(jax.grad(value))(jnp.float32(1.0)), -(y @ A64 @ y), rtol=1e-4)
+    spread = abs(b64 @ y - y @ A64 @ y)
+    assert 0 < spread < 1e-3 * abs(y @ A64 @ y)
+    assert abs(float(jax.jit(jax.grad(value))(jnp.float32(1.0))) + y @ A64 @ y) < 2 * spread
