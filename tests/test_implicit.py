@@ -352,9 +352,12 @@ def test_gradients_do_not_depend_on_the_scale_of_the_loss(x64, solver):
         return jnp.mean((x - p.x) ** 2)
 
     theta = jnp.array([1e5, 2.0])
+    # (The scale is an argument, so both scales run one compiled program per mode.)
+    reverse_of = jax.jit(jax.grad(lambda th, scale: scale * loss(th, diffrax.RecursiveCheckpointAdjoint())))
+    forward_of = jax.jit(jax.jacfwd(lambda th, scale: scale * loss(th, diffrax.ForwardMode())))
     for scale in (1.0, 1e-12):
-        reverse = jax.jit(jax.grad(lambda th: scale * loss(th, diffrax.RecursiveCheckpointAdjoint())))(theta) / scale
-        forward = jax.jit(jax.jacfwd(lambda th: scale * loss(th, diffrax.ForwardMode())))(theta) / scale
+        reverse = reverse_of(theta, jnp.asarray(scale)) / scale
+        forward = forward_of(theta, jnp.asarray(scale)) / scale
         if scale == 1.0:
             expected = forward
             np.testing.assert_allclose(reverse, expected, rtol=1e-6)

@@ -195,3 +195,21 @@ def test_the_implicit_midpoint_rule_fails_loudly_where_stiff_contact_starts_with
     assert np.all(np.isfinite(euler.x))
     assert np.max(np.linalg.norm(np.asarray(euler.v[-1]), axis=-1)) < 1.0  # settling on the ball
     assert np.min(np.linalg.norm(np.asarray(euler.x[-1]), axis=-1)) > 0.25
+
+
+def test_backward_euler_corrections_converge_or_the_step_fails():
+    # ImplicitEuler(iterations=k) adds simplified-Newton corrections towards the exact backward
+    # Euler step: on a hanging rope at 1/60 s they converge, each run nearer Newton's exact
+    # step; where stiff contact starts within a step (the cloth on the ball) they diverge, and
+    # the step fails rather than returning their result.
+    p, system = jp.scenes.rope(10, stiffness=500.0)
+    run = lambda solver: np.asarray(jp.simulate(system, p, 1.0, 1 / 60, solver=solver).x[-1])
+    exact = run(jp.ImplicitEuler(newton=True))
+    errors = [np.abs(run(jp.ImplicitEuler(iterations=k)) - exact).max() for k in (1, 3)]
+    assert errors[1] < 0.1 * errors[0]
+    cloth, springs = jp.scenes.cloth(12, 12, mass=0.5, stiffness=1e5, damping=1.0)
+    x = np.asarray(cloth.x)
+    cloth = jp.Particles(jnp.asarray(np.stack([x[:, 0] - 0.5, x[:, 2] + 0.5, np.full(len(x), 0.6)], 1)), m=cloth.m)
+    system = jp.System(springs.forces, colliders=[jp.Sphere(jnp.zeros(3), 0.3, stiffness=1e4)])
+    traj = jp.simulate(system, cloth, 1.0, 1 / 60, solver=jp.ImplicitEuler(iterations=2), throw=False)
+    assert traj.result == diffrax.RESULTS.nonlinear_divergence

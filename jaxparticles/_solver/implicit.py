@@ -35,9 +35,10 @@ whose right-hand sides are cotangents or tangents of any size, are as accurate a
 A step that fails is reported, raised or returned by `simulate` like every failure, never
 silently taken: a conjugate-gradient solve that breaks down or does not converge is
 `diffrax.RESULTS.breakdown`; a step of the midpoint rule after which the energy exceeds what the
-solve started with plus what its forces can supply (`energy_rtol`) is
-`diffrax.RESULTS.nonlinear_divergence` (its corrections diverge where stiff contact starts
-within a step); Newton's method that does not converge (`newton=True`) is
+solve started with plus what its forces can supply (`energy_rtol`), or a backward-Euler step
+whose corrections (`iterations > 1`) left a larger residual than its linearised step, is
+`diffrax.RESULTS.nonlinear_divergence` (corrections diverge where stiff contact starts within a
+step); Newton's method that does not converge (`newton=True`) is
 `diffrax.RESULTS.nonlinear_max_steps_reached`.
 """
 
@@ -82,6 +83,9 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     theta: ClassVar[float]
     default_iterations: ClassVar[int]
     implicit: ClassVar[bool] = True
+    # Whether simplified-Newton corrections (iterations > 1) must reduce the step's residual
+    # (backward Euler; the midpoint rule is checked against the energy instead).
+    checks_corrections: ClassVar[bool] = False
 
     rtol: float | None = None
     atol: float | None = None
@@ -219,15 +223,23 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         return jax.lax.stop_gradient(10 * optx.rms_norm(mask * h * force_error / diagonal))
 
     def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
-        """`(Δv, cg_failed)`: Baraff–Witkin's linearised step, then simplified-Newton
-        corrections with the same matrix."""
+        """`(Δv, cg_failed, diverged)`: Baraff–Witkin's linearised step, then simplified-Newton
+        corrections with the same matrix; `diverged` where the class checks its corrections
+        (`checks_corrections`) and the last left a larger residual than the linearised step's."""
         dv, failed, solve, _ = self._first_solve(f0, lin, diagonal, v0, m, mask, h)
         iterations = self.default_iterations if self.iterations is None else self.iterations
+        size = lambda r: optx.rms_norm(mask * r / diagonal)  # in m/s of Δv (Jacobi-scaled)
+        first = None
         for _ in range(iterations - 1):
             residual = self._residual(field, dv, x0, v0, m, mask, mass, h, t)
+            first = size(residual) if first is None else first
             delta, failed_now = solve(-residual * mask)
             dv, failed = dv + delta, failed | failed_now
-        return dv, failed
+        if first is None or not self.checks_corrections:
+            return dv, failed, jnp.zeros((), bool)
+        last = size(self._residual(field, dv, x0, v0, m, mask, mass, h, t))
+        floor = self._rounding_floor(lin, f0, x0, v0, mask, diagonal, h)  # (residuals below it are noise)
+        return dv, failed, jax.lax.stop_gradient(~(last <= first + floor))
 
     def _newton(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, guess):
         theta = self.theta
@@ -280,8 +292,8 @@ def _step(solver, field, t0, t1, y0, args):
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
     diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
-    dv, failed = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
-    result = _step_result(failed, jnp.zeros((), bool))
+    dv, failed, diverged = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
+    result = _step_result(failed, diverged & (not solver.newton))
     if solver.newton:
         dv, newton_result = solver._newton(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, dv)
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
@@ -367,8 +379,9 @@ _one_solve.defvjp(_one_solve_fwd, _one_solve_bwd)
 def _step_result(cg_failed, gained) -> diffrax.RESULTS:
     """The step's result: `breakdown` where a conjugate-gradient solve broke down or did not
     converge within `max_cg_steps` (lineax's own `max_steps_reached` would read as the whole
-    solve's step budget), else `nonlinear_divergence` where the step raised the energy beyond
-    what the forces can supply (`ImplicitMidpoint.energy_rtol`). Newton's own failure
+    solve's step budget), else `nonlinear_divergence` where the step's corrections diverged
+    (`ImplicitEuler`) or it raised the energy beyond what the forces can supply
+    (`ImplicitMidpoint.energy_rtol`). Newton's own failure
     (`newton=True`) is
     `nonlinear_max_steps_reached`."""
     result = diffrax.RESULTS.where(gained, diffrax.RESULTS.nonlinear_divergence, diffrax.RESULTS.successful)
@@ -393,9 +406,12 @@ class ImplicitEuler(AbstractImplicitSolver):
         float64.
     - `max_cg_steps`: conjugate-gradient iterations a step before the step fails. Default 1000.
     - `iterations`: linear solves a step with the same matrix: the linearised step, then
-        `iterations - 1` simplified-Newton corrections $M\,\delta = -(M\,\Delta v - h f(x_\theta,
-        v_\theta))$ towards the θ-method's equations. Default 1 here (Baraff–Witkin's step), 2
-        for [`jaxparticles.ImplicitMidpoint`][].
+        `iterations - 1` simplified-Newton corrections $A\,\delta = -(M\,\Delta v - h f(x_\theta,
+        v_\theta))$ with the step's matrix $A$ towards the θ-method's equations. Default 1 here
+        (Baraff–Witkin's step), 2 for [`jaxparticles.ImplicitMidpoint`][]. Here, corrections
+        whose last leaves a larger residual (scaled by the Jacobi diagonal, beyond the rounding
+        floor below) than the linearised step's diverged, and the step fails
+        (`diffrax.RESULTS.nonlinear_divergence`).
     - `two_level`: the two-level preconditioner (a coarse correction on blocks of the grid, see
         `jaxparticles._preconditioner`) for systems whose particles a grid interaction lays
         out: `True` always, `False` never (Jacobi's alone), `None` (default) from 2048
@@ -412,6 +428,7 @@ class ImplicitEuler(AbstractImplicitSolver):
 
     theta: ClassVar[float] = 1.0
     default_iterations: ClassVar[int] = 1
+    checks_corrections: ClassVar[bool] = True
 
     def order(self, terms):
         return 1
