@@ -349,8 +349,8 @@ class ConstraintSet(eqx.Module):
     inverse masses `w` `(N,)` (1/kg, zero on pinned particles: `inverse_masses`).
 
     **Fields:** `constraints`, the [`jaxparticles.HardConstraint`][]s (stacked into one $C$);
-    `solver`, the lineax solver of $J W J^\top \lambda = b$, or `None` for the default chosen
-    by `solver_for` (the one rule, stated there).
+    `solver`, the lineax solver of $J W J^\top \lambda = b$, or `None` for the default
+    (`solver_for`: the rule stated in [`jaxparticles.System`][]'s docstring).
     """
 
     constraints: tuple[HardConstraint, ...]

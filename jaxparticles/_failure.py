@@ -28,9 +28,10 @@ _HINTS = {
     "Use a smaller dt, or looser tolerances or a larger budget: for jaxparticles.ImplicitEuler/ImplicitMidpoint "
     "(newton=True) newton_rtol=, newton_atol=, max_newton_steps=; for diffrax's "
     "implicit solvers a root_finder with looser rtol/atol (e.g. diffrax.VeryChord(rtol=1e-8, atol=1e-8)).",
-    "nonlinear_divergence": "an implicit step diverged: in jaxparticles.ImplicitEuler/ImplicitMidpoint, a step "
-    "raised the energy beyond what the forces can supply (energy_rtol=), as the midpoint rule's corrections do "
-    "where stiff contact starts within a step; use jaxparticles.ImplicitEuler() or a smaller dt. For diffrax's implicit "
+    "nonlinear_divergence": "an implicit step diverged: in jaxparticles.ImplicitMidpoint a step raised the "
+    "energy beyond what the forces can supply (energy_rtol=), in jaxparticles.ImplicitEuler(iterations > 1) its "
+    "corrections raised the residual, as simplified-Newton corrections do where stiff contact starts within a "
+    "step; use jaxparticles.ImplicitEuler() (one solve a step) or a smaller dt. For diffrax's implicit "
     "solvers: a smaller dt, a Newton root finder (root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
     "adaptive stepsize_controller so that diverging steps are retried smaller.",
     "breakdown": "a linear solve broke down or did not converge: in jaxparticles.ImplicitEuler/ImplicitMidpoint, "
@@ -70,6 +71,15 @@ NONFINITE_GRADIENT = (
 )
 
 
+def _hint(name: str, item, max_steps, indefinite: tuple[str, ...]) -> str:
+    """The text for diffrax's failure code `name` (`item`): what happened and what to change."""
+    hint = NONFINITE_STATE if name == "nonfinite" else _HINTS.get(name)
+    text = hint.format(max_steps=max_steps) if hint else f"the solve failed: {diffrax.RESULTS[item]}"
+    if name == "breakdown" and indefinite:
+        text += INDEFINITE.format(names=", ".join(indefinite))
+    return text
+
+
 def message(result, max_steps=None, indefinite: tuple[str, ...] = ()) -> str:
     """What a concrete failed `result` (a `diffrax.RESULTS`) means and what to change, or `""`
     for `successful`. `indefinite` names the system's energies whose Hessians an implicit step
@@ -77,13 +87,7 @@ def message(result, max_steps=None, indefinite: tuple[str, ...] = ()) -> str:
     for name in _DIFFRAX_CODES:
         item = getattr(diffrax.RESULTS, name, None)
         if item is not None and bool(result == item):
-            hint = NONFINITE_STATE if name == "nonfinite" else _HINTS.get(name)
-            if hint is None:
-                return f"the solve failed: {diffrax.RESULTS[item]}"
-            text = hint.format(max_steps="max_steps" if max_steps is None else max_steps)
-            if name == "breakdown" and indefinite:
-                text += INDEFINITE.format(names=", ".join(indefinite))
-            return text
+            return _hint(name, item, "max_steps" if max_steps is None else max_steps, indefinite)
     if bool(result == diffrax.RESULTS.successful):
         return ""
     return f"the solve failed: {diffrax.RESULTS[result]}"
@@ -98,11 +102,7 @@ def diffrax_conditions(result: diffrax.RESULTS, max_steps, indefinite: tuple[str
         item = getattr(diffrax.RESULTS, name, None)
         if item is None:
             continue
-        hint = NONFINITE_STATE if name == "nonfinite" else _HINTS.get(name)
-        text = hint.format(max_steps=max_steps) if hint else f"the solve failed: {diffrax.RESULTS[item]}"
-        if name == "breakdown" and indefinite:
-            text += INDEFINITE.format(names=", ".join(indefinite))
-        out.append((result == item, text))
+        out.append((result == item, _hint(name, item, max_steps, indefinite)))
     out.append((result != diffrax.RESULTS.successful, "the solve failed (diffrax reported an unsuccessful result)"))
     return out
 

@@ -20,9 +20,7 @@ import optimistix as optx
 from . import _failure
 from ._constraints import inverse_masses
 from ._colliders.base import AbstractCollider
-from ._forces.base import AbstractGridInteraction, AbstractPairInteraction, AbstractPotential
-from ._forces.gravity import Gravity
-from ._forces.mouse import MouseSpring
+from ._forces.base import AbstractPotential
 from ._contact_model import AbstractContactModel, ExactImpacts, HardContact, SoftContact, tolerance_for
 from ._neighbors import NeighborList
 from ._particles import Particles
@@ -292,11 +290,9 @@ def _projects(project, system, solver, controller, exact) -> bool:
 
 
 def _energies_taken_as_they_are(system) -> tuple[str, ...]:
-    """The type names of `system`'s potentials whose Hessians an implicit step takes as they are
-    (no per-element projection), other than those known convex (gravity, the mouse spring,
-    colliders' penalties); pair and grid interactions project their own blocks."""
-    convex = (Gravity, MouseSpring, AbstractCollider, AbstractPairInteraction, AbstractGridInteraction)
-    names = [type(f).__name__ for f in system.forces if isinstance(f, AbstractPotential) and not isinstance(f, convex)]
+    """The type names of `system`'s potentials whose Hessians an implicit step takes as they are,
+    possibly indefinite (`AbstractPotential.definite_hessian` false)."""
+    names = [type(f).__name__ for f in system.forces if isinstance(f, AbstractPotential) and not f.definite_hessian]
     return tuple(dict.fromkeys(names))
 
 

@@ -122,7 +122,7 @@ def plot_frame(ax, x, pairs, *, color="C0", size=None):
     segments = x[pairs] if len(pairs) else np.zeros((0, 2, dim))
     if dim == 2:
         # One polyline broken by NaNs: updating it is one array copy (a LineCollection builds a
-        # Path per segment, ~10 ms per 1000 springs).
+        # Path per segment on every update).
         (lines,) = ax.plot(*_broken_line(x, pairs).T, "-", color="0.3", lw=0.6)
         (points,) = ax.plot(x[:, 0], x[:, 1], "o", ms=size ** 0.5 * 2, color=color)
     else:

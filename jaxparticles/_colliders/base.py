@@ -6,6 +6,8 @@ like every other force, so `System` derives its forces with `jax.grad` in the sa
 
 import abc
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -88,6 +90,8 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     `signed_distance` for one point and the `dim` property; the soft contact energy and dissipation
     are shared here.
     """
+
+    definite_hessian: ClassVar[bool] = True  # a penalty of the penetration depth, convex where it acts
 
     contact: eqx.AbstractVar[Contact]
 

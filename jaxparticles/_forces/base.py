@@ -62,7 +62,15 @@ class AbstractForce(eqx.Module):
 
 
 class AbstractPotential(AbstractForce):
-    r"""A conservative force $f = -\partial U / \partial x$."""
+    r"""A conservative force $f = -\partial U / \partial x$.
+
+    `definite_hessian` (a class attribute): whether an implicit step's linearisation of it is
+    positive semi-definite wherever it is taken — its energy is convex, or its `hessian`
+    projects its own blocks. `False` (the default, e.g. `Constraint`, `Potential`): its
+    Hessian is taken as it is and may be indefinite, which is named as the likely cause when
+    an implicit step's conjugate gradients break down."""
+
+    definite_hessian: ClassVar[bool] = False
 
     @abc.abstractmethod
     def potential_energy(self, x: Float[Array, "N d"], m: Float[Array, " N"], t: Scalar) -> Scalar:
@@ -118,6 +126,8 @@ class AbstractPairInteraction(AbstractPotential, AbstractDissipation):
     leading axis `S`), as `Springs` does.
     """
 
+    definite_hessian: ClassVar[bool] = True  # each pair's block projected to its positive part
+
     pairs: eqx.AbstractVar[Int[Array, "S 2"]]
     # True when each pair's energy is a function of |l| alone and its dissipation damps along
     # l only (springs, soft spheres): the implicit solvers then project each pair's Hessian in
@@ -170,6 +180,8 @@ class AbstractGridInteraction(AbstractPotential, AbstractDissipation):
     separation and adds it back into shifted slices of a force grid — a stencil, with no index
     arrays, gathers or scatters.
     """
+
+    definite_hessian: ClassVar[bool] = True  # each pair's block projected to its positive part
 
     shape: eqx.AbstractVar[tuple[int, ...]]
     offsets: eqx.AbstractVar[tuple[tuple[int, ...], ...]]

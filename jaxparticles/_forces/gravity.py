@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -13,6 +15,8 @@ class Gravity(AbstractPotential):
 
     - `g`: the acceleration $G$ (m/s²), shape `(d,)`, e.g. `jnp.array([0.0, -9.81])`.
     """
+
+    definite_hessian: ClassVar[bool] = True  # linear in x: zero Hessian
 
     g: Float[Array, " d"]
 

@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
@@ -31,6 +33,8 @@ class MouseSpring(AbstractPotential, AbstractDissipation):
     - `active`: 1.0 (pulling) or 0.0 (released), any value in `[0, 1]` scales the spring.
         Default 0.0.
     """
+
+    definite_hessian: ClassVar[bool] = True  # a zero-length spring: convex
 
     anchor: Float[Array, " d"]
     index: Int[Array, ""]

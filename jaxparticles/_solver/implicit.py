@@ -235,7 +235,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             first = size(residual) if first is None else first
             delta, failed_now = solve(-residual * mask)
             dv, failed = dv + delta, failed | failed_now
-        if first is None or not self.checks_corrections:
+        if first is None or not self.checks_corrections or self.newton:  # (Newton checks itself)
             return dv, failed, jnp.zeros((), bool)
         last = size(self._residual(field, dv, x0, v0, m, mask, mass, h, t))
         floor = self._rounding_floor(lin, f0, x0, v0, mask, diagonal, h)  # (residuals below it are noise)
@@ -293,7 +293,7 @@ def _step(solver, field, t0, t1, y0, args):
     lin = field.linearise(x0, v0, m, t)
     diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
     dv, failed, diverged = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
-    result = _step_result(failed, diverged & (not solver.newton))
+    result = _step_result(failed, diverged)
     if solver.newton:
         dv, newton_result = solver._newton(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, dv)
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
@@ -381,8 +381,7 @@ def _step_result(cg_failed, gained) -> diffrax.RESULTS:
     converge within `max_cg_steps` (lineax's own `max_steps_reached` would read as the whole
     solve's step budget), else `nonlinear_divergence` where the step's corrections diverged
     (`ImplicitEuler`) or it raised the energy beyond what the forces can supply
-    (`ImplicitMidpoint.energy_rtol`). Newton's own failure
-    (`newton=True`) is
+    (`ImplicitMidpoint.energy_rtol`). Newton's own failure (`newton=True`) is
     `nonlinear_max_steps_reached`."""
     result = diffrax.RESULTS.where(gained, diffrax.RESULTS.nonlinear_divergence, diffrax.RESULTS.successful)
     return diffrax.RESULTS.where(cg_failed, diffrax.RESULTS.breakdown, result)
@@ -443,8 +442,8 @@ class ImplicitMidpoint(AbstractImplicitSolver):
     By default two linear solves a step with one matrix: the linearised step, then one
     simplified-Newton correction. That is second order where the linearisation is the exact
     Jacobian (no projected pair, no direct force, no position-dependent dissipation), first
-    order otherwise; `newton=True` solves the nonlinear
-    equations: the implicit midpoint rule itself, second order always.
+    order otherwise; `newton=True` solves the nonlinear equations: the implicit midpoint rule
+    itself, second order always.
 
     The midpoint rule conserves energy (up to its error) where backward Euler dissipates it, so
     its steps are checked against the energy: a step fails (`diffrax.RESULTS.nonlinear_divergence`,
