@@ -306,8 +306,8 @@ class InteractiveSimulation:
 
     def frame(self) -> None:
         """`advance()` and paint the figure (what the timer calls in a window): the moving
-        artists are blitted over the saved static background, far cheaper than a full redraw
-        (the interactive frame-rate experiment measures both)."""
+        artists are blitted over the saved static background instead of redrawing the whole
+        figure (the interactive frame-rate experiment times the draw)."""
         start = time.perf_counter()
         self.advance()
         canvas = self.figure.canvas
