@@ -78,7 +78,7 @@ def one_row(index):
             r = jp.fit(loss_fn, guess, spring_params, steps=(40, 150)[index], rtol=(0.0, 1e-7)[index])
             return r.model, f"{len(r.losses) - 1}", f"{r.evaluations}"
         first = jp.fit(loss_fn, guess, spring_params, steps=40, rtol=1e-3)
-        second = jp.fit_least_squares(residual_fn, first.model, spring_params, steps=30)
+        second = jp.fit_least_squares(residual_fn, first.model, spring_params, steps=30, damping=1e-2)
         return second.model, f"{len(first.losses) - 1} + {len(second.losses) - 1}", f"{first.evaluations} + {second.evaluations}"
 
     times = []

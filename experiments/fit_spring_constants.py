@@ -127,7 +127,8 @@ def main(argv=None):
     unc = None
     if not args.per_spring:
         residual_fn = jp.trajectory_residuals(observed, p, sigma=args.noise, **sim)
-        lm = jp.fit_least_squares(residual_fn, result.model, spring_params, steps=args.lm_steps, progress=True)
+        lm = jp.fit_least_squares(residual_fn, result.model, spring_params, steps=args.lm_steps, progress=True,
+                                  damping=1e-2)
         lm_time = time.perf_counter() - fit_start - lbfgs_time
         print(f"L-BFGS: {len(result.losses) - 1} iterations ({result.evaluations} evaluations), {lbfgs_time:.1f} s; "
               f"Levenberg-Marquardt: {lm.evaluations} evaluations, {lm_time:.1f} s, converged: {lm.converged}")

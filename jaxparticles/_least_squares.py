@@ -20,7 +20,7 @@ import optimistix as optx
 
 from ._fit import FitResult, progress_bar, trainable
 from ._matrix_free import matrix_free, run as run_matrix_free
-from ._parameters import DENSE_MAX, Parameters, has_forward_mode, place, residuals_at
+from ._parameters import DENSE_MAX, REVERSE_WARNING, Parameters, residuals_and_jacobian_at, residuals_at
 from ._residuals import forward_capable
 
 _ACCEPTED = (optx.LevenbergMarquardt, optx.GaussNewton, optx.Dogleg, optx.IndirectLevenbergMarquardt)
@@ -35,7 +35,8 @@ def default_solver(dtype) -> optx.AbstractLeastSquaresSolver:
 
 
 def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=None, steps: int = 100,
-                      positive=True, progress=False, tol: float = 1e-2, jacobian: str = "auto") -> FitResult:
+                      positive=True, progress=False, tol: float = 1e-2, jacobian: str = "auto",
+                      damping: float | None = None) -> FitResult:
     r"""Minimise $\chi^2 = \sum_i r_i^2$ of `residual_fn(model)` `(n,)` over the leaves
     `where(model)` by Levenberg–Marquardt (or another Gauss–Newton-type optimistix solver).
 
@@ -60,6 +61,13 @@ def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=N
     - `progress`: `True` for a `tqdm.auto` bar, or a bar of your own.
     - `jacobian`: `"dense"`, `"matrix-free"`, or `"auto"` (default): dense for up to 256
         parameters, matrix-free above (see below).
+    - `damping`: the first Levenberg–Marquardt damping $\lambda_0$, relative to the diagonal
+        of $J^\top J$ at the start (Marquardt's scaling makes that diagonal 1): `None` (default)
+        for optimistix's 1 with the dense Jacobian and Nielsen's $10^{-3}$ matrix-free. A
+        start near the minimum (an L-BFGS result whose loss has settled) takes nearly
+        Gauss–Newton steps at once with `damping=1e-2`; from far away a small damping costs
+        rejected steps. Only for `LevenbergMarquardt` and the matrix-free fit: a `ValueError`
+        for another solver (`IndirectLevenbergMarquardt` takes its own `lambda_0`).
     - `tol`: the fit stops (`converged`) when the Gauss–Newton step from the accepted iterate
         is at most `tol` standard errors long (in the covariance's metric, $|J\Delta|^2 \le$
         `tol`$^2 s^2$, with $s^2$ as in [`jaxparticles.uncertainty`][]): the estimate is then
@@ -90,58 +98,63 @@ def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=N
     params = Parameters(model, where, positive, "fit_least_squares")
     if jacobian not in ("auto", "dense", "matrix-free"):
         raise ValueError(f"fit_least_squares: jacobian must be 'auto', 'dense' or 'matrix-free', got {jacobian!r}")
+    if damping is not None and not (isinstance(damping, (int, float)) and np.isfinite(damping) and damping > 0):
+        raise ValueError(f"fit_least_squares: damping must be a finite number > 0 (or None), got {damping!r}")
     if jacobian == "matrix-free" or (jacobian == "auto" and params.size > DENSE_MAX):
         if solver is not None:
             raise ValueError("fit_least_squares: the matrix-free fit (more than 256 parameters, or "
                              "jacobian='matrix-free') is its own Levenberg-Marquardt; pass solver=None, or "
                              "jacobian='dense' for an optimistix solver")
-        return _fit_matrix_free(residual_fn, model, where, params, steps, tol, progress)
+        return _fit_matrix_free(residual_fn, model, where, params, steps, tol, progress, damping)
     solver = default_solver(params.dtype) if solver is None else solver
     if not isinstance(solver, _ACCEPTED):
         raise ValueError(f"fit_least_squares: solver must be one of {', '.join('optimistix.' + c.__name__ for c in _ACCEPTED)}, "
                          f"got {type(solver).__name__}")
+    if damping is not None and not isinstance(solver, optx.LevenbergMarquardt):
+        raise ValueError(f"fit_least_squares: damping is optimistix.LevenbergMarquardt's first lambda; "
+                         f"{type(solver).__name__} takes none here (pass damping=None)")
     theta0 = params.theta
     fwd = forward_capable(residual_fn)
-    jac = "fwd" if has_forward_mode(lambda th: fwd(params.to_model(th)), theta0) else "bwd"
-    if jac == "bwd":
-        warnings.warn("fit_least_squares: the residual function has no forward mode (a jax.custom_vjp inside it); its "
-                      "Jacobian is taken in reverse mode, one reverse pass per residual", stacklevel=2)
-        fwd = residual_fn
-    programs = _programs(fwd, params.layout, solver, jac)
+    # The residuals and their Jacobian at each trial point come from one compiled program,
+    # shared with jp.uncertainty and with every later fit of the same residual function; the
+    # solver's step program is linear algebra on them (see _Programs).
+    evaluate = lambda theta: residuals_and_jacobian_at(fwd, residual_fn, params.layout, model, theta)
+    r0, jac0, forward = evaluate(theta0)
+    if not bool(forward):
+        warnings.warn("fit_least_squares: " + REVERSE_WARNING, stacklevel=2)
+    if not (np.all(np.isfinite(np.asarray(r0))) and np.all(np.isfinite(np.asarray(jac0)))):
+        raise ValueError("fit_least_squares: the residuals are not finite at the start, " + _where_text(params, theta0))
     # Marquardt's scaling: the solver works on u = D (theta - theta0), D the start's Jacobian
     # column norms, so that its damping lambda*I is lambda*diag(J^T J) in theta and its trust
-    # region's first radius means the same for a stiffness and a damping. D comes from a first
-    # step with D = 1 (its Jacobian is the start's), by the same compiled step program.
-    f_struct = jax.eval_shape(lambda th: fwd(params.to_model(th)), theta0)
-    dof = max(int(f_struct.shape[0]) - params.size, 1)
-    known = bool(getattr(residual_fn, "sigma_known", False))
-    u0 = jnp.zeros_like(theta0)
-    ones = jnp.ones_like(theta0)
-    state0 = programs.initial_state(u0, (model, theta0, ones), f_struct)
-    first = programs.step(u0, state0, (model, theta0, ones))
-    if not float(first[2]) < float(jnp.finfo(params.dtype).max) / 32:  # the non-finite sentinel of _finite
-        raise ValueError("fit_least_squares: the residuals are not finite at the start, " + _where_text(params, theta0))
-    norms = first[8]
+    # region's first radius means the same for a stiffness and a damping.
+    norms = jnp.linalg.norm(jac0, axis=0)
     scale = jnp.where(jnp.isfinite(norms) & (norms > 0), norms, 1.0)
-    args = (model, theta0, scale)
+    dof = max(int(r0.shape[0]) - params.size, 1)
+    known = bool(getattr(residual_fn, "sigma_known", False))
+    programs = _programs(solver)
+    u0 = jnp.zeros_like(theta0)
+    state = programs.initial_state(u0, (r0, jac0, u0), jax.ShapeDtypeStruct(r0.shape, r0.dtype))
+    if damping is not None:  # Levenberg-Marquardt's lambda is 1 / its trust region's step size
+        state = eqx.tree_at(lambda s: s.search_state.step_size, state,
+                            jnp.asarray(1.0 / damping, state.search_state.step_size.dtype))
     to_theta = lambda u: theta0 + u / scale
-    state = state0
-    step = lambda u, state: programs.step(u, state, args)
 
     bar = progress_bar(progress, steps, "fit_least_squares")
     u, losses, history, nan_at = u0, [], [], None
     done, result, taken, radius = False, optx.RESULTS.successful, 0, 1.0
     for k in range(steps):
         previous = np.asarray(u)
-        u, state, chi2, done, result, trial, radius, decrement, _ = step(u, state)
+        trial = state.y_eval  # where the solver evaluates the residuals in this step
+        r, jac = (r0, jac0) if k == 0 else evaluate(to_theta(trial))[:2]
+        u, state, chi2, done, result, radius, decrement = programs.step(u, state, (r, jac / scale, trial))
         taken = k + 1
         # Within `tol` standard errors of the minimum: the Gauss-Newton step from here has
         # length sqrt(decrement / s^2) in the metric of the covariance.
         s2 = 1.0 if known else float(chi2) / dof
         near = bool(np.isfinite(float(decrement))) and float(decrement) <= tol**2 * s2
         rejected = k > 0 and np.array_equal(np.asarray(u), previous)
-        if nan_at is None and rejected and not np.all(np.isfinite(np.asarray(residuals_at(fwd, params.layout, model, trial)))):
-            nan_at = (k, trial)
+        if nan_at is None and rejected and not np.all(np.isfinite(np.asarray(r))):
+            nan_at = (k, np.asarray(to_theta(trial)))
         losses.append(float(chi2))
         history.append(np.asarray(to_theta(u)))
         if bar is not None:
@@ -154,9 +167,18 @@ def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=N
     # A trust region shrunk to nothing ends with a zero step, which the solver's tolerance on
     # the change of the iterate counts as converged: it is not.
     collapsed = radius is not None and float(radius) <= float(jnp.finfo(params.dtype).eps)
-    converged = bool(near or (bool(done) and bool(result == optx.RESULTS.successful) and not collapsed))
+    # The solver's own tolerance (a small change of the iterate and of the residuals) is also
+    # met by steps a small trust region keeps short far from the minimum: it counts as
+    # converged only where the Gauss-Newton step left is within 10 tol standard errors.
+    distance = float(np.sqrt(max(float(decrement), 0.0) / s2)) if np.isfinite(float(decrement)) else float("inf")
+    solver_stop = bool(done) and bool(result == optx.RESULTS.successful) and not collapsed
+    converged = bool(near or (solver_stop and distance <= 10 * tol))
     if converged:
         message = ""
+    elif solver_stop:
+        message = (f"fit_least_squares: the solver's tolerance was met, but the Gauss-Newton step from the result is "
+                   f"{distance:.3g} standard errors long: it is not at a minimum (the steps shrank where the residuals' "
+                   "linear model predicts them badly); start nearer, e.g. fit with jp.fit first")
     elif not bool(done):
         message = (f"fit_least_squares: no convergence within steps={steps} (the last step changed chi^2 from "
                    f"{losses[max(0, len(losses) - 2)]:.6g} to {losses[-1]:.6g}); pass more steps")
@@ -165,7 +187,7 @@ def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=N
                    "(the residuals are not smooth there, or not finite around it); start nearer, or fit with jp.fit first")
     else:
         message = f"fit_least_squares: the solver stopped: {result}"
-    return _result(params, model, where, history, losses, converged, taken + 1, message, nan_at)
+    return _result(params, model, where, history, losses, converged, taken, message, nan_at)
 
 
 def _result(params, model, where, history, losses, converged, evaluations, message, nan_at) -> FitResult:
@@ -185,59 +207,67 @@ def _result(params, model, where, history, losses, converged, evaluations, messa
 
 
 class _Programs:
-    """The compiled pieces of a fit, for one residual function, `where` layout, solver and
-    Jacobian mode: kept (`_programs`) so that another fit of the same kind (another noise draw,
-    another start) runs them without compiling again. The model, the start and the scaling are
-    arguments, not constants."""
+    """The compiled step of a solver. The residual function it minimises, `fn(u, (r, jac,
+    u_at))`, returns residuals `r` evaluated outside at the solver's trial point `u_at` (a
+    custom JVP gives `jac @ du` for their linearisation), so the step is linear algebra on
+    `(n,)` and `(n, P)` arrays: it compiles in a moment, and one program serves every residual
+    function of the same size. It is an error (raised) for the solver to evaluate anywhere
+    else; optimistix's Gauss–Newton family evaluates once per step, at `state.y_eval`."""
 
-    def __init__(self, func, layout, solver, jac):
-        self.solver, self.options, self.tags, self._state = solver, {"jac": jac}, frozenset(), None
-
-        def fn(u, args):
-            model, theta0, scale = args
-            return _finite(func(place(layout, model, theta0 + u / scale))), None
-
-        self.fn = fn
+    def __init__(self, solver):
+        self.solver, self.options, self.tags, self._state = solver, {"jac": "fwd"}, frozenset(), {}
+        self.fn = lambda u, args: (_evaluated(u, *args), None)
         self.step = eqx.filter_jit(self._step)  # the state's linearisation jaxpr is static, kept by identity
 
     def initial_state(self, u0, args, f_struct):
-        # The initial state depends only on shapes (zeros, and the linearisation's structure):
-        # one for every fit of this kind, so its static jaxpr, and the compiled step, are reused.
-        if self._state is None:
-            self._state = self.solver.init(self.fn, u0, args, self.options, f_struct, None, self.tags)
-        return self._state
+        # The initial state depends only on shapes: one per size of problem, so its static
+        # jaxpr, and the compiled step, are reused by every fit of that size.
+        key = (u0.shape, u0.dtype, f_struct.shape)
+        if key not in self._state:
+            self._state[key] = self.solver.init(self.fn, u0, args, self.options, f_struct, None, self.tags)
+        return self._state[key]
 
     def _step(self, u, state, args):
-        model, theta0, scale = args
-        trial = state.y_eval
+        r, jac, u_at = args
+        ok = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
+        args = (_finite(r), jnp.where(ok, jac, 0.0), u_at)
         u, state, _ = self.solver.step(self.fn, u, args, self.options, state, self.tags)
         done, result = self.solver.terminate(self.fn, u, args, self.options, state, self.tags)
         chi2 = jnp.sum(state.f_info.residual**2)
-        return (u, state, chi2, done, result, theta0 + trial / scale, _step_size(state),
-                *_newton_decrement(state.f_info))
+        return (u, state, chi2, done, result, _step_size(state), _newton_decrement(state.f_info))
 
 
-def _programs(func, layout, solver, jac) -> _Programs:
+@jax.custom_jvp
+def _evaluated(u, r, jac, u_at):
+    return eqx.error_if(r, jnp.any(u != u_at), "fit_least_squares: the solver evaluated its residuals away from "
+                        "the trial point they were computed at")
+
+
+@_evaluated.defjvp
+def _evaluated_jvp(primals, tangents):
+    u, r, jac, u_at = primals
+    return _evaluated(u, r, jac, u_at), jac @ tangents[0]
+
+
+def _programs(solver) -> _Programs:
     try:
-        return _cached_programs(func, layout, solver, jac)
+        return _cached_programs(solver)
     except TypeError:  # a solver with array fields is not hashable: compile for this fit alone
-        return _Programs(func, layout, solver, jac)
+        return _Programs(solver)
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_programs(func, layout, solver, jac) -> _Programs:
-    return _Programs(func, layout, solver, jac)
+def _cached_programs(solver) -> _Programs:
+    return _Programs(solver)
 
 
 def _newton_decrement(f_info):
     r"""$|J \Delta|^2$ for the Gauss–Newton step $\Delta$ from the accepted iterate: the
     residuals' squared norm projected on the Jacobian's columns, from its QR (the decrease of
     $\chi^2$ the linearised model predicts; in units of $s^2$, the squared distance to the
-    minimum in the covariance's metric); and the Jacobian's column norms."""
-    operator, residual = f_info.jac, f_info.residual
-    matrix = operator.as_matrix()
-    q, _ = jnp.linalg.qr(matrix)
-    return jnp.sum((q.T @ residual) ** 2), jnp.linalg.norm(matrix, axis=0)
+    minimum in the covariance's metric)."""
+    q, _ = jnp.linalg.qr(f_info.jac.as_matrix())
+    return jnp.sum((q.T @ f_info.residual) ** 2)
 
 
 def _step_size(state):
@@ -255,7 +285,7 @@ def _finite(r):
     return jnp.where(jnp.all(jnp.isfinite(r)), r, jnp.full_like(r, big))
 
 
-def _fit_matrix_free(residual_fn, model, where, params, steps, tol, progress) -> FitResult:
+def _fit_matrix_free(residual_fn, model, where, params, steps, tol, progress, damping) -> FitResult:
     theta0 = params.theta
     r0 = np.asarray(residuals_at(residual_fn, params.layout, model, theta0))
     if not np.all(np.isfinite(r0)):
@@ -270,7 +300,8 @@ def _fit_matrix_free(residual_fn, model, where, params, steps, tol, progress) ->
 
     known = bool(getattr(residual_fn, "sigma_known", False))
     _, losses, history, converged, evaluations, nan_at = run_matrix_free(
-        programs, model, theta0, steps, tol, max(r0.shape[0] - params.size, 1), known, on_step)
+        programs, model, theta0, steps, tol, max(r0.shape[0] - params.size, 1), known, on_step,
+        1e-3 if damping is None else damping)
     if bar is not None and bar is not progress:
         bar.close()
     message = "" if converged else (f"fit_least_squares: no convergence within steps={steps} (matrix-free; chi^2 "

@@ -76,14 +76,15 @@ def matrix_free(forward, backward, layout, cg_rtol=1e-3, cg_steps=100) -> Matrix
     return MatrixFree(forward, backward, layout, cg_rtol, cg_steps)
 
 
-def run(programs: MatrixFree, model, theta0, steps, tol, dof, known, on_step):
+def run(programs: MatrixFree, model, theta0, steps, tol, dof, known, on_step, damping=1e-3):
     """The Levenberg–Marquardt loop. `on_step(k, theta, chi2)` after each step. Returns
-    `(theta, losses, history, converged, evaluations, nonfinite_at)`."""
+    `(theta, losses, history, converged, evaluations, nonfinite_at)`; the first damping is
+    `damping` times the mean diagonal of J^T J."""
     theta = theta0
     r = np.asarray(programs.residuals(model, theta))
     chi2 = float(np.sum(r.astype(np.float64) ** 2))
     mean_diag = float(programs.scale(model, theta, jax.random.key(0)))
-    lam, nu = 1e-3 * max(mean_diag, np.finfo(np.float32).tiny), 2.0
+    lam, nu = damping * max(mean_diag, np.finfo(np.float32).tiny), 2.0
     losses, history = [chi2], [np.asarray(theta)]
     converged, evaluations, nonfinite_at = False, 1, None
     for k in range(1, steps):

@@ -6,7 +6,6 @@ kept positive enters as $\theta = \log p$, so a step in $\theta$ is relative to 
 and the value stays positive.
 """
 
-import warnings
 from collections.abc import Callable
 
 import equinox as eqx
@@ -133,24 +132,37 @@ def _entry_names(path: str, shape) -> list[str]:
 
 
 def jacobian(fn: Callable, theta: Float[Array, " P"], *, reverse_fn: Callable | None = None,
-             batch: int = 16, with_value: bool = False):
-    """The dense Jacobian `d fn / d theta` `(n, P)`: one Jacobian-vector product per column
-    (forward mode, `batch` columns at a time), or, where `fn` has no forward mode (a
-    `jax.custom_vjp` inside, e.g. a reverse-only adjoint), one vector-Jacobian product per row
-    of `reverse_fn` (or `fn`), with a warning that this costs `n` reverse passes.
-    `with_value=True` returns `(fn(theta), jacobian)`."""
+             batch: int = 16) -> tuple[Array, Array, bool]:
+    """`(fn(theta), d fn / d theta, forward)`: the value `(n,)`, the dense Jacobian `(n, P)`,
+    and whether it was taken in forward mode: one Jacobian-vector product per column (`batch`
+    columns at a time), or, where `fn` has no forward mode (a `jax.custom_vjp` inside, e.g. a
+    reverse-only adjoint), one vector-Jacobian product per row of `reverse_fn` (or `fn`),
+    which costs `n` reverse passes (callers say so: `REVERSE_WARNING`)."""
     if has_forward_mode(fn, theta):
         basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
         column = lambda t: jax.jvp(fn, (theta,), (t,))
         values, columns = jax.lax.map(column, basis, batch_size=min(batch, theta.shape[0]))
-        return (values[0], columns.T) if with_value else columns.T
-    warnings.warn("the residual function has no forward mode (a jax.custom_vjp inside it, such as "
-                  "diffrax.RecursiveCheckpointAdjoint); its Jacobian is taken in reverse mode, one reverse pass per "
-                  "residual. Build it with jp.trajectory_residuals, or simulate with adjoint=diffrax.ForwardMode(), "
-                  "for one forward pass per parameter", stacklevel=3)
+        return values[0], columns.T, True
     value, pullback = jax.vjp(reverse_fn or fn, theta)
-    jac = jax.vmap(pullback)(jnp.eye(value.shape[0], dtype=value.dtype))[0]
-    return (value, jac) if with_value else jac
+    return value, jax.vmap(pullback)(jnp.eye(value.shape[0], dtype=value.dtype))[0], False
+
+
+REVERSE_WARNING = ("the residual function has no forward mode (a jax.custom_vjp inside it, such as "
+                   "diffrax.RecursiveCheckpointAdjoint); its Jacobian is taken in reverse mode, one reverse pass per "
+                   "residual. Build it with jp.trajectory_residuals, or simulate with adjoint=diffrax.ForwardMode(), "
+                   "for one forward pass per parameter")
+
+
+@eqx.filter_jit
+def residuals_and_jacobian_at(forward: Callable, backward: Callable, layout: tuple, model, theta):
+    """`(r, J, forward)` of the model with its trained leaves set from `theta` (see
+    `jacobian`; `forward` a 0-d boolean array). One program per residual function, layout and
+    model structure (the functions and `layout` are static, the model's arrays are not): the
+    least-squares steps, the uncertainty and every further fit of the same kind (another noise
+    draw) share it."""
+    value, jac, fwd = jacobian(lambda th: forward(place(layout, model, th)), theta,
+                               reverse_fn=lambda th: backward(place(layout, model, th)))
+    return value, jac, jnp.asarray(fwd)
 
 
 @eqx.filter_jit

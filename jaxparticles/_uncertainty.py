@@ -29,7 +29,7 @@ import numpy as np
 import optimistix as optx
 
 from ._matrix_free import linearised, normal_operator
-from ._parameters import DENSE_MAX, Parameters, jacobian, place, residuals_at
+from ._parameters import DENSE_MAX, REVERSE_WARNING, Parameters, residuals_and_jacobian_at, residuals_at
 from ._residuals import TrajectoryResiduals, forward_capable
 
 # A relative standard error above this (sd(log p) for a positive parameter) is "weakly
@@ -258,7 +258,9 @@ def uncertainty(residual_fn: Callable, model, where: Callable, *, sigma2=None, p
         if not np.isfinite(sigma2) or sigma2 <= 0:
             raise ValueError(f"uncertainty: sigma2 must be finite and > 0, got {sigma2}")
     theta = params.theta
-    r, jac = _residuals_and_jacobian(forward_capable(residual_fn), residual_fn, params.layout, model, theta)
+    r, jac, forward = residuals_and_jacobian_at(forward_capable(residual_fn), residual_fn, params.layout, model, theta)
+    if not bool(forward):
+        warnings.warn("uncertainty: " + REVERSE_WARNING, stacklevel=2)
     r, jac = np.asarray(r, np.float64), np.asarray(jac, np.float64)
     if not (np.all(np.isfinite(r)) and np.all(np.isfinite(jac))):
         raise ValueError("uncertainty: the residuals or their Jacobian are not finite at the model")
@@ -345,15 +347,6 @@ def uncertainty(residual_fn: Callable, model, where: Callable, *, sigma2=None, p
                       "standard errors: discretisation error competes with the noise; refit with a smaller dt or a "
                       "higher-order solver", stacklevel=2)
     return result
-
-
-@eqx.filter_jit
-def _residuals_and_jacobian(forward, backward, layout, model, theta):
-    """The residuals and their dense Jacobian at `theta`; compiled once per residual function,
-    `where` and model structure (the functions and `layout` are static, the model's arrays are
-    not), so refitting another noise draw reuses the program."""
-    return jacobian(lambda th: forward(place(layout, model, th)), theta,
-                    reverse_fn=lambda th: backward(place(layout, model, th)), with_value=True)
 
 
 def standard_errors(residual_fn: Callable, model, where: Callable, entries, *, sigma2=None, positive=True,

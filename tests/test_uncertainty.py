@@ -282,6 +282,25 @@ def test_bad_input_names_the_field(x64):
         jp.fit_least_squares(residuals, unstable, WHERE)
     with pytest.raises(ValueError, match=r"positive must be a bool"):
         jp.fit_least_squares(residuals, start, WHERE, positive=(True,))
+    with pytest.raises(ValueError, match=r"damping must be a finite number > 0"):
+        jp.fit_least_squares(residuals, start, WHERE, damping=0.0)
+    with pytest.raises(ValueError, match=r"Dogleg takes none"):
+        jp.fit_least_squares(residuals, start, WHERE, solver=optx.Dogleg(rtol=1e-8, atol=1e-8), damping=1e-2)
+
+
+def test_a_solver_tolerance_met_far_from_the_minimum_is_not_convergence(x64):
+    # A loose solver tolerance stops Levenberg-Marquardt after its first damped step on a linear
+    # model, half way to the minimum: the Gauss-Newton step left is the rest of the way, many
+    # standard errors long, so the fit says it has not converged, and why.
+    where = lambda m: (m["a"], m["b"])
+    loose = optx.LevenbergMarquardt(rtol=1e3, atol=1e3)
+    with pytest.warns(UserWarning, match="the solver's tolerance was met, but the Gauss-Newton step"):
+        fit = jp.fit_least_squares(_linear, {"a": jnp.asarray(0.0), "b": jnp.zeros(2)}, where, positive=False,
+                                   solver=loose)
+    exact = np.linalg.lstsq(X, Y, rcond=None)[0]
+    got = np.concatenate([np.atleast_1d(fit.model["a"]), fit.model["b"]])
+    assert not fit.converged and "not at a minimum" in fit.message
+    assert np.max(np.abs(got - exact) / np.abs(exact)) > 0.1
 
 
 @pytest.fixture(scope="module")
@@ -317,12 +336,13 @@ def test_matrix_free_standard_errors_equal_the_dense_ones(x64, per_spring_chain)
         jp.standard_errors(residuals, fit.model, where, [4])
 
 
-@pytest.mark.parametrize("solver", [optx.GaussNewton(rtol=1e-12, atol=1e-12), optx.Dogleg(rtol=1e-12, atol=1e-12)],
-                         ids=["gauss-newton", "dogleg"])
-def test_other_gauss_newton_solvers_reach_the_linear_minimum(x64, solver):
+@pytest.mark.parametrize("solver, damping", [(optx.GaussNewton(rtol=1e-12, atol=1e-12), None),
+                                             (optx.Dogleg(rtol=1e-12, atol=1e-12), None), (None, 1e-2)],
+                         ids=["gauss-newton", "dogleg", "levenberg-marquardt-small-damping"])
+def test_other_gauss_newton_solvers_reach_the_linear_minimum(x64, solver, damping):
     where = lambda m: (m["a"], m["b"])
     fit = jp.fit_least_squares(_linear, {"a": jnp.asarray(0.0), "b": jnp.zeros(2)}, where, positive=False,
-                               solver=solver, tol=1e-9)
+                               solver=solver, tol=1e-9, damping=damping)
     exact = np.linalg.lstsq(X, Y, rcond=None)[0]
     np.testing.assert_allclose(np.concatenate([np.atleast_1d(fit.model["a"]), fit.model["b"]]), exact, rtol=1e-8)
     assert fit.converged and fit.message == ""
@@ -335,7 +355,8 @@ def test_a_fit_out_of_steps_says_so(x64):
     with pytest.warns(UserWarning, match="no convergence within steps=2"):
         fit = jp.fit_least_squares(residuals, start, WHERE, steps=2)
     assert not fit.converged and "pass more steps" in fit.message
-    assert len(fit.losses) == 2 and fit.losses[-1] < fit.losses[0] and fit.evaluations == 3
+    # Each step evaluates the residuals and their Jacobian once, the first at the start.
+    assert len(fit.losses) == 2 and fit.losses[-1] < fit.losses[0] and fit.evaluations == 2
 
 
 def test_residuals_count_only_observed_samples_and_concatenate_a_batch():
