@@ -35,8 +35,9 @@ which is as much as the precision can give: a residual computed in it carries er
 $\varepsilon\,|A|\,|y|$ itself. Where $\kappa(A)\,\varepsilon$ exceeds `rtol`, as for stiff
 float32 cloth whose solution is large on soft modes, the relative test above cannot be met at
 all and the iterations would stagnate at that floor until `max_steps`. An underestimate of
-$\|A\|$ (the largest diagonal entry) only lowers the floor. A breakdown ($p \cdot A p$ not
-positive beyond rounding, so $A$ or $P$ is not positive definite, or $r \cdot P r = 0$ at a
+$\|A\|$ (the largest diagonal entry) only lowers the floor. A breakdown ($p \cdot A p \le
+100\,\varepsilon\,|p|\,|A p|$, not positive beyond rounding, so $A$ or $P$ is not positive
+definite: a test independent of the preconditioner's scale, or $r \cdot P r = 0$ at a
 residual that is not small) stops the iterations and is reported (`lineax.RESULTS.breakdown`),
 as is running out of steps
 (`lineax.RESULTS.max_steps_reached`).
@@ -120,10 +121,12 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         if not lx.is_positive_semidefinite(preconditioner):
             raise ValueError("ConjugateGradient: the preconditioner must be tagged positive semi-definite")
         leaves = jax.tree.leaves(vector)
-        size = sum(leaf.size for leaf in leaves)
         dtype = jnp.result_type(*leaves)
-        # lineax's threshold for p·Ap against r·z: a multiple of n eps.
-        floor = 2 * 100 * float(np.finfo(dtype).eps) * size
+        # A breakdown is p·Ap not positive beyond its own rounding, |p||Ap| times a multiple of
+        # eps: a test on p and Ap alone, which a scaling of the preconditioner (p and Ap both
+        # scale with it) leaves unchanged. (lineax compares p·Ap with r·Pr, which scales with
+        # the preconditioner once less: a preconditioner scaled down would break down falsely.)
+        floor = 100 * float(np.finfo(dtype).eps)
         rtol, atol, norm = self.rtol, self.atol, self.norm
         # The system scaled to a largest right-hand side entry of 1 (see the module).
         scale = largest_entry(vector)
@@ -155,7 +158,7 @@ class ConjugateGradient(lx.AbstractLinearSolver):
             _, y, r, p, gamma, steps, broke = s
             Ap = operator.mv(p)
             pAp = _dot(p, Ap)
-            ok = pAp > floor * jnp.abs(gamma)
+            ok = pAp > floor * jnp.sqrt(_dot(p, p) * _dot(Ap, Ap))
             alpha = jnp.where(ok, gamma / jnp.where(ok, pAp, 1.0), 0.0)
             diff = jax.tree.map(lambda p: alpha * p, p)
             y = _axpy(1.0, diff, y)

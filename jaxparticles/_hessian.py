@@ -18,6 +18,9 @@ gradients); nothing is hand-differentiated. Three kinds of parts:
 - pair and grid interactions: each pair's $d\times d$ Hessian block with respect to its own
   separation, projected to its positive part — in closed form for radial pairs (an energy of
   $|l|$ alone, damping along $l$ only: springs, soft spheres), else by an eigendecomposition;
+- elements of multi-particle energies (`Constraint` rows): each element's $(kd)\times(kd)$
+  Hessian block of its own particles, projected to its positive part by an eigendecomposition
+  (or its Gauss–Newton term), `ElementHessian`;
 - every other potential and dissipation: the Hessian-vector product of their summed energies
   (`jax.linearize`), as it is (a collider's penalty energy is convex where it acts);
 - direct forces (`ForceField`): left out of the matrix (their Jacobian is not symmetric); they
@@ -30,7 +33,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from . import _kernels
 from ._grid import grid_region
@@ -383,6 +386,74 @@ class GridHessian(AbstractHessian):
 
     def grid_shape(self):
         return self.g.shape
+
+
+class ElementHessian(AbstractHessian):
+    r"""The per-element blocks of a multi-particle energy: element $e$ (a row of `indices`
+    `(M, k)`) couples its `k` particles by its own $(k d) \times (k d)$ stiffness block $K_e$
+    and damping block $C_e$ (`(M, k d, k d)`, symmetric positive semi-definite), added into the
+    particles' rows and columns: $K p = \sum_e P_e^\top K_e P_e\, p$ with $P_e$ the gather of
+    its particles. Built by `element_blocks`."""
+
+    indices: Int[Array, "M k"]
+    stiffness: Array
+    damping: Array | None
+    n: int = eqx.field(static=True)
+
+    def _apply(self, blocks, p):
+        m, k = self.indices.shape
+        pe = p[self.indices].reshape(m, -1)
+        out = jnp.einsum("mij,mj->mi", blocks, pe).reshape(m, k, p.shape[-1])
+        return jnp.zeros_like(p).at[self.indices].add(out)
+
+    def _diagonal(self, blocks):
+        m, k = self.indices.shape
+        d = jnp.diagonal(blocks, axis1=-2, axis2=-1).reshape(m, k, -1)
+        return jnp.zeros((self.n, d.shape[-1]), d.dtype).at[self.indices].add(d)
+
+    def stiffness_mv(self, p):
+        return self._apply(self.stiffness, p)
+
+    def damping_mv(self, p):
+        return jnp.zeros_like(p) if self.damping is None else self._apply(self.damping, p)
+
+    def stiffness_diagonal(self):
+        return self._diagonal(self.stiffness)
+
+    def damping_diagonal(self):
+        return None if self.damping is None else self._diagonal(self.damping)
+
+    def step_mv(self, alpha, beta):
+        blocks = beta * self.stiffness if self.damping is None else beta * self.stiffness + alpha * self.damping
+        return lambda p: self._apply(blocks, p)
+
+
+def element_blocks(energy, behaviour, xs, stiffness, damping, mode: str):
+    r"""The stiffness and damping blocks `(M, k d, k d)` of elements with energies
+    $E_e = \tfrac{k_{s,e}}{2}\, c_e \cdot c_e$ and dissipations
+    $D_e = \tfrac{k_{d,e}}{2}\, \dot c_e \cdot \dot c_e$ of behaviour functions $c_e$ of their
+    own positions `xs` `(M, k, d)`.
+
+    - `energy(xs_e, e) -> E_e` and `behaviour(xs_e, e) -> c_e` (flattened), for one element's
+      positions `(k, d)` and its row `e`.
+    - `mode="projected"`: $K_e$ is the positive part (`psd_part`) of the exact Hessian
+      $\partial^2 E_e/\partial x_e^2 = k_s (J_e^\top J_e + \sum_i c_i \nabla^2 c_i)$, the
+      nearest positive semi-definite matrix (Teran et al., SCA 2005, per element).
+      `mode="gauss-newton"`: $K_e = k_s J_e^\top J_e$ with $J_e = \partial c_e/\partial x_e$
+      (Baraff & Witkin 1998's approximation, dropping the curvature of $c$).
+    - $C_e = k_d J_e^\top J_e$ in both: the dissipation is quadratic in $v$ with exactly this
+      Hessian.
+    """
+    m, k, d = xs.shape
+    rows = jnp.arange(m)
+    jac = jax.vmap(jax.jacfwd(behaviour))(xs, rows).reshape(m, -1, k * d)  # (M, c, k d)
+    gram = jnp.einsum("mci,mcj->mij", jac, jac)
+    if mode == "gauss-newton":
+        stiff = stiffness[:, None, None] * gram
+    else:
+        hess = jax.vmap(jax.hessian(energy))(xs, rows).reshape(m, k * d, k * d)
+        stiff = psd_part(0.5 * (hess + jnp.swapaxes(hess, -1, -2)))
+    return stiff, damping[:, None, None] * gram
 
 
 class AutodiffHessian(AbstractHessian):

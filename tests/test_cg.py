@@ -102,6 +102,30 @@ def test_a_zero_right_hand_side_gives_zero_at_once():
     assert bool(jnp.all(sol.value == 0))
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_the_breakdown_test_does_not_depend_on_the_preconditioners_scale(dtype, request):
+    # Preconditioned CG's iterates do not depend on a scaling c of the preconditioner (z, p and
+    # alpha p are c z, c p and the same step), so neither may its breakdown test: an SPD system
+    # is solved alike with c in 1e-8 .. 1e8, and an indefinite one breaks down for every c.
+    if dtype == "float64":
+        request.getfixturevalue("x64")
+    A, b = (jnp.asarray(a, dtype) for a in _spd(40, 5, condition=1e2))
+    solver = ConjugateGradient(rtol=1e-5, atol=1e-5, norm=optx.rms_norm, max_steps=200)
+    solve = jax.jit(lambda A, b, c: lx.linear_solve(
+        lx.MatrixLinearOperator(A, PSD), b, solver, throw=False,
+        options={"preconditioner": lx.TaggedLinearOperator(lx.DiagonalLinearOperator(c / jnp.diag(A)), PSD)}))
+    exact = np.linalg.solve(np.asarray(A, np.float64), np.asarray(b, np.float64))
+    steps = set()
+    for c in (1e-8, 1.0, 1e8):
+        sol = solve(A, b, jnp.asarray(c, dtype))
+        assert sol.result == lx.RESULTS.successful, c
+        np.testing.assert_allclose(sol.value, exact, rtol=0, atol=1e-3 * np.abs(exact).max())
+        steps.add(int(sol.stats["num_steps"]))
+        bad = solve(A - 2 * jnp.max(jnp.linalg.eigvalsh(A)) * jnp.eye(40, dtype=A.dtype), b, jnp.asarray(c, dtype))
+        assert bad.result == lx.RESULTS.breakdown, c
+    assert max(steps) - min(steps) <= 1
+
+
 @pytest.mark.parametrize("case", ["indefinite", "out of steps", "singular preconditioner"])
 def test_a_failed_solve_is_reported_never_returned_as_converged(case):
     # An operator tagged positive semi-definite that is not (p·Ap < 0 on its first direction)

@@ -508,12 +508,13 @@ def test_an_unconverged_solve_is_a_failure_raised_or_returned():
     assert traj.result == diffrax.RESULTS.breakdown
     assert "conjugate gradients" in traj.message and "max_cg_steps" in traj.message
     assert "likely cause" not in traj.message  # springs' blocks are projected: definite
-    # With a multi-particle energy whose Hessian the step takes as it is, that is named as the
-    # likely cause.
-    bent = jp.System(system.forces + (jp.Constraint(jp.Distance(0.3), [[0, 7]], 10.0),))
+    # With an energy whose Hessian the step takes as it is (a `Potential` of all positions),
+    # that is named as the likely cause; a `Constraint`'s blocks are projected, so it is not.
+    rod = lambda x, t: 5.0 * (jnp.linalg.norm(x[0] - x[7]) - 0.3) ** 2
+    bent = jp.System(system.forces + (jp.Potential(rod), jp.Constraint(jp.Distance(0.3), [[0, 7]], 10.0)))
     traj = jp.simulate(bent, p, t1=0.1, dt=1 / 60, solver=starved, throw=False)
     assert traj.result == diffrax.RESULTS.breakdown
-    assert "likely cause" in traj.message and "(Constraint)" in traj.message
+    assert "likely cause" in traj.message and "(Potential)" in traj.message and "Constraint" not in traj.message
     newton = jp.ImplicitEuler(newton=True, max_newton_steps=1, newton_rtol=1e-12, newton_atol=1e-12)
     assert jp.simulate(system, p, t1=0.1, dt=1 / 60, solver=newton, throw=False).result != diffrax.RESULTS.successful
 

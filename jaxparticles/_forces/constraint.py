@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -5,6 +7,7 @@ from jaxtyping import Array, Float, Int
 
 from .._numerics import safe_norm
 from .._validation import as_float, as_index, check_index_range, check_scalar_or
+from .._hessian import ElementHessian, element_blocks
 from .base import AbstractDissipation, AbstractPotential, wrap_fn
 
 
@@ -76,14 +79,28 @@ class Constraint(AbstractPotential, AbstractDissipation):
     - `stiffness`: $k_s$, `>= 0`, a scalar or `(M,)`. Units: N per unit of `c` per unit of `c`
         per metre, i.e. N/m when `c` is a length.
     - `damping`: $k_d$, `>= 0`, scalar or `(M,)`. Default 0.
+    - `hessian_mode`: how an implicit step linearises it (the forces are the same either way).
+        `"projected"` (default): each constraint's own $(kd) \times (kd)$ Hessian block
+        $k_s (J^\top J + \sum_i c_i \nabla^2 c_i)$, $J = \partial c/\partial x$ of its `k`
+        particles, projected to its positive part (an eigendecomposition per constraint;
+        Teran et al., SCA 2005); `"gauss-newton"`: $k_s J^\top J$ (Baraff & Witkin, 1998),
+        cheaper, without the curvature of `c`. Either is positive semi-definite, so the step's
+        conjugate gradients cannot break down on it, however stiff the constraint; the damping's
+        block $k_d J^\top J$ is exact.
     """
 
     fn: object
     indices: Int[Array, "*M k"]
     stiffness: Float[Array, "*M"]
     damping: Float[Array, "*M"]
+    hessian_mode: str = eqx.field(static=True)
 
-    def __init__(self, fn, indices, stiffness, damping=0.0):
+    definite_hessian: ClassVar[bool] = True  # each constraint's block projected (or Gauss-Newton)
+
+    def __init__(self, fn, indices, stiffness, damping=0.0, hessian_mode="projected"):
+        if hessian_mode not in ("projected", "gauss-newton"):
+            raise ValueError(f"Constraint.hessian_mode: expected 'projected' or 'gauss-newton', got {hessian_mode!r}")
+        self.hessian_mode = hessian_mode
         self.fn = wrap_fn(fn, "Constraint.fn")
         indices = as_index(indices, "Constraint.indices")
         if indices.ndim not in (1, 2) or indices.shape[-1] == 0:
@@ -120,3 +137,16 @@ class Constraint(AbstractPotential, AbstractDissipation):
         del m, t
         c_dot = self._batched(lambda fn, xs, vs: jax.jvp(fn, (xs,), (vs,))[1], x, v)
         return self._sum_sq(self.damping, c_dot)
+
+    def hessian(self, x, v, t, *, reverse_mode=False):
+        del v, t, reverse_mode
+        indices = self.indices if self.indices.ndim == 2 else self.indices[None]
+        m = indices.shape[0]
+        mapped = self.indices.ndim == 2 and row_axes(self.fn, self.indices, "Constraint") is not None
+        row_fn = (lambda e: jax.tree.map(lambda a: a[e], self.fn)) if mapped else (lambda e: self.fn)
+        ks = jnp.broadcast_to(self.stiffness, (m,))
+        kd = jnp.broadcast_to(self.damping, (m,))
+        behaviour = lambda xs, e: jnp.ravel(row_fn(e)(xs))
+        energy = lambda xs, e: 0.5 * ks[e] * jnp.sum(behaviour(xs, e) ** 2)
+        stiff, damp = element_blocks(energy, behaviour, x[indices], ks, kd, self.hessian_mode)
+        return ElementHessian(indices, stiff, damp, x.shape[0])

@@ -1,0 +1,145 @@
+"""Implicit steps' linearisation of multi-particle energies (`jp.Constraint`): each constraint's
+own Hessian block, projected to its positive part (or its Gauss–Newton term), against dense
+Hessians of the energies as jax derives them; and a stiff bending cloth stepped implicitly."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxparticles as jp
+
+
+def bend(xs):
+    """`1 - cos θ` of the angle between the two segments of three particles `(3, d)`."""
+    a, b = xs[1] - xs[0], xs[2] - xs[1]
+    return 1.0 - jnp.dot(a, b) / jnp.sqrt((jnp.sum(a * a) + 1e-12) * (jnp.sum(b * b) + 1e-12))
+
+
+def _dense(fn, x):
+    n = x.size
+    return np.asarray(jax.hessian(lambda y: fn(y.reshape(x.shape)))(x.ravel())).reshape(n, n)
+
+
+def _linearisation(force, x, v):
+    return jp.System([force]).prepare(jp.ImplicitEuler()).linearise(x, v, jnp.ones(x.shape[0]), 0.0)
+
+
+def _matrix(mv, x):
+    n = x.size
+    return np.stack([np.asarray(mv(jnp.eye(n, dtype=x.dtype)[k].reshape(x.shape))).ravel() for k in range(n)], axis=1)
+
+
+def _triples(n):
+    return np.array([(i, i + 1, i + 2) for i in range(n - 2)] + [(0, 2, 4)])
+
+
+def test_bending_blocks_are_the_positive_parts_of_each_elements_hessian(x64):
+    # A bent chain of seven particles with 1 - cos θ on six (partly overlapping) triples: the
+    # exact Hessian is indefinite; the linearisation is the sum of each triple's 9 x 9 Hessian
+    # block projected to its positive part (eigendecomposed here with numpy), so it is positive
+    # semi-definite and at least the exact Hessian (B+ - B = B- >= 0 per element); the
+    # forces are unchanged.
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(np.cumsum(rng.normal(size=(7, 3)), axis=0))
+    triples = _triples(7)
+    ks = jnp.asarray(rng.uniform(1.0, 5.0, len(triples)))
+    force = jp.Constraint(bend, triples, ks)
+    energy = lambda y: force.potential_energy(y, None, 0.0)
+    exact = _dense(energy, x)
+    expected = np.zeros((21, 21))
+    for row, k in zip(triples, np.asarray(ks)):
+        H = _dense(lambda xs: 0.5 * k * bend(xs) ** 2, x[row])
+        w, V = np.linalg.eigh(0.5 * (H + H.T))
+        block = (V * np.maximum(w, 0.0)) @ V.T
+        dofs = np.concatenate([np.arange(3 * i, 3 * i + 3) for i in row])
+        expected[np.ix_(dofs, dofs)] += block
+    lin = _linearisation(force, x, jnp.zeros_like(x))
+    got = _matrix(lin.stiffness_mv, x)
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(lin.diagonal(0.0, 1.0, x)).ravel(), np.diag(expected), rtol=1e-10, atol=1e-12)
+    assert np.linalg.eigvalsh(exact).min() < -1e-3
+    assert np.linalg.eigvalsh(got).min() > -1e-10
+    assert np.linalg.eigvalsh(got - exact).min() > -1e-10
+    particles = jp.Particles(x, jnp.zeros_like(x), jnp.ones(7), jnp.zeros(7, bool))
+    np.testing.assert_allclose(jp.System([force]).force(particles), -jax.grad(energy)(x), rtol=1e-12, atol=1e-12)
+
+
+def test_gauss_newton_blocks_are_ks_jt_j_and_exact_for_a_linear_behaviour(x64):
+    # `hessian_mode="gauss-newton"`: k_s JᵀJ per constraint. For Coincidence (c linear in x) that
+    # is the exact Hessian; for the bending triples it equals k_s ∇c ∇cᵀ summed. The damping
+    # blocks k_d JᵀJ are the dissipation's exact Hessian in v, whatever the mode.
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(7, 3)))
+    v = jnp.asarray(rng.normal(size=(7, 3)))
+    pairs = np.array([[0, 3], [1, 5], [2, 6]])
+    linear = jp.Constraint(jp.Coincidence(), pairs, 4.0, 0.5, hessian_mode="gauss-newton")
+    lin = _linearisation(linear, x, v)
+    np.testing.assert_allclose(_matrix(lin.stiffness_mv, x), _dense(lambda y: linear.potential_energy(y, None, 0.0), x),
+                               rtol=1e-12, atol=1e-12)
+    triples = _triples(7)
+    bending = jp.Constraint(bend, triples, 3.0, 0.2, hessian_mode="gauss-newton")
+    lin = _linearisation(bending, x, v)
+    expected = np.zeros((21, 21))
+    for row in triples:
+        g = np.zeros(21)
+        g[np.concatenate([np.arange(3 * i, 3 * i + 3) for i in row])] = np.asarray(jax.grad(bend)(x[row])).ravel()
+        expected += 3.0 * np.outer(g, g)
+    np.testing.assert_allclose(_matrix(lin.stiffness_mv, x), expected, rtol=1e-10, atol=1e-12)
+    damping = _dense(lambda w: bending.dissipation(x, w, None, 0.0), v)
+    np.testing.assert_allclose(_matrix(lin.damping_mv, v), damping, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(_matrix(lin.step_mv(0.3, 0.02), x), 0.3 * damping + 0.02 * expected, rtol=1e-10, atol=1e-12)
+
+
+def test_per_row_lengths_and_a_single_constraint_get_their_own_blocks(x64):
+    # A Distance with one length per row, and a constraint of one row ((k,) indices): each
+    # stretched distance's exact Hessian is positive semi-definite, so the projection keeps it.
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(5, 3)))
+    pairs = np.array([[0, 1], [1, 2], [3, 4]])
+    r = 0.5 * jnp.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    rods = jp.Constraint(jp.Distance(r), pairs, jnp.array([2.0, 3.0, 4.0]))
+    got = _matrix(_linearisation(rods, x, jnp.zeros_like(x)).stiffness_mv, x)
+    np.testing.assert_allclose(got, _dense(lambda y: rods.potential_energy(y, None, 0.0), x), rtol=1e-10, atol=1e-12)
+    one = jp.Constraint(bend, np.array([0, 2, 4]), 2.0)
+    got = _matrix(_linearisation(one, x, jnp.zeros_like(x)).stiffness_mv, x)
+    H = _dense(lambda xs: bend(xs) ** 2, x[np.array([0, 2, 4])])
+    w, V = np.linalg.eigh(H)
+    dofs = np.concatenate([np.arange(3 * i, 3 * i + 3) for i in (0, 2, 4)])
+    expected = np.zeros((15, 15))
+    expected[np.ix_(dofs, dofs)] = (V * np.maximum(w, 0.0)) @ V.T
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError, match="hessian_mode"):
+        jp.Constraint(bend, np.array([0, 2, 4]), 2.0, hessian_mode="exact")
+
+
+def _bending_cloth(n, k):
+    """A flat `n x n` cloth (structural and shear springs) 0.3 m above a ball of radius 0.25,
+    with `1 - cos θ` bending on every row's and column's consecutive triples, stiffness `k`."""
+    p, s = jp.scenes.cloth(nx=n, ny=n, size=1.0, mass=0.5, shear=True)
+    x = np.asarray(p.x)
+    x = np.stack([x[:, 0] - 0.5, x[:, 2] + 0.5, np.full(len(x), 0.3)], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    triples = [(idx[j, i - 1], idx[j, i], idx[j, i + 1]) for j in range(n) for i in range(1, n - 1)]
+    triples += [(idx[j - 1, i], idx[j, i], idx[j + 1, i]) for j in range(1, n - 1) for i in range(n)]
+    p = jp.Particles(jnp.asarray(x, p.x.dtype), p.v, p.m, jnp.zeros(n * n, bool))
+    system = jp.System([s.forces[0], s.forces[1], jp.Constraint(bend, np.array(triples), k)],
+                       colliders=[jp.Sphere(jnp.array([0.0, 0.0, 0.0]), 0.25)])
+    return p, system
+
+
+def test_a_stiff_bending_cloth_drapes_over_a_ball_with_large_implicit_steps():
+    # 16 x 16 cloth, bending 1e3 on 1 - cos θ, dropped onto a ball, 1.5 s of backward-Euler
+    # steps of 1/60 s in float32: the conjugate gradients no longer break down on the bending
+    # Hessian (indefinite as it is), the run ends, the cloth lies on the ball (its nearest
+    # particle within 1 cm of the surface over the last third, no particle deeper inside than
+    # 1 cm of the contact's penetration), and nothing moves faster than a fall from its height
+    # would give.
+    p, system = _bending_cloth(16, 1e3)
+    ts = jnp.linspace(0.0, 1.5, 16)[1:]
+    traj = jp.simulate(system, p, t1=1.5, dt=1 / 60, solver=jp.ImplicitEuler(), saveat=ts, throw=False)
+    assert bool(traj.succeeded), traj.message
+    distance = np.linalg.norm(np.asarray(traj.x), axis=-1)  # from the ball's centre
+    assert np.all(distance.min(axis=1) > 0.25 - 0.01)
+    assert np.all(distance[-5:].min(axis=1) < 0.25 + 0.01)  # lying on the ball at the end
+    assert np.max(np.abs(np.asarray(traj.v))) < np.sqrt(2 * 9.81 * 0.9)
