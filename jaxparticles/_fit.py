@@ -4,6 +4,7 @@ Small and composable, optax-style: `fit` is a Python loop over one jitted optax 
 piece can be used on its own (`trainable` with `eqx.partition`, `squared_error` in any loss).
 """
 
+import functools
 import pathlib
 from collections.abc import Callable
 
@@ -104,7 +105,7 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     finite. A first-order optimiser has no such recourse: its loss turns NaN. The `losses` are
     those of the accepted iterates.
     """
-    optimizer = optax.lbfgs() if optimizer is None else optimizer
+    optimizer = _default_optimizer() if optimizer is None else optimizer
     if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
         raise ValueError(f"fit: steps must be a positive integer, got {steps!r}")
     if not (isinstance(rtol, (int, float)) and 0 <= rtol < 1):
@@ -112,9 +113,9 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     spec = trainable(model, where)
     params, static = eqx.partition(model, spec)
     Parameters(model, where, bool(positive), "fit")  # floating, finite, and > 0 where trained in log space
-    to_model = (lambda th: eqx.combine(jtu.tree_map(jnp.exp, th), static)) if positive else (lambda th: eqx.combine(th, static))
+    positive = bool(positive)
+    to_model = lambda th: _to_model(th, static, positive)
     theta = jtu.tree_map(jnp.log, params) if positive else params
-    objective = lambda th: loss_fn(to_model(th))
     state = optimizer.init(theta)
     losses, history, start, theta0 = [], [], 0, theta
     if checkpoint is not None:
@@ -124,22 +125,10 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
         if checkpoint.exists():
             theta, state, losses, history = _resume(checkpoint, theta, state, spec, to_model, steps)
             start = len(losses)
-    if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
-        objective = _outside_where_not_finite(objective)
-        value_and_grad = optax.value_and_grad_from_state(objective)
-    else:  # a first-order optimiser (Adam, SGD, ...)
-        value_and_grad = lambda th, state: jax.value_and_grad(objective)(th)
-
     # Strongly typed iterates: optax's initial state holds weakly typed scalars that its updates
-    # return strongly typed, which would make `step` compile three times (once per new type).
+    # return strongly typed, which would make the step compile three times (once per new type).
     theta, state = _like(theta, theta), _like(state, state)
-
-    @jax.jit
-    def step(th, state):
-        value, grad = value_and_grad(th, state=state)
-        updates, new_state = optimizer.update(grad, state, th, value=value, grad=grad, value_fn=objective)
-        # The same types out as in, so that every step runs the one compiled program.
-        return _like(optax.apply_updates(th, updates), th), _like(new_state, state), value, _evaluations(new_state)
+    step = lambda th, state: _step(loss_fn, optimizer, positive, static, th, state)
 
     bar = progress_bar(progress, steps)
     if bar is not None and start:
@@ -233,6 +222,34 @@ def _resume(path, theta, state, spec, to_model, steps):
     losses = list(saved["losses"])
     history = [jtu.tree_map(lambda a, k=k: a[k], saved["history"]) for k in range(done)]
     return saved["theta"], saved["state"], losses, history
+
+
+@functools.cache
+def _default_optimizer() -> optax.GradientTransformation:
+    # One instance, so that the compiled step (keyed on the optimizer's functions) is shared
+    # by every fit with the default.
+    return optax.lbfgs()
+
+
+def _to_model(theta, static, positive: bool):
+    return eqx.combine(jtu.tree_map(jnp.exp, theta) if positive else theta, static)
+
+
+@eqx.filter_jit
+def _step(loss_fn, optimizer, positive, static, th, state):
+    """One optimiser step from `th`: `(th, state, loss at th, evaluations)`. Compiled once per
+    loss function, optimizer and model structure (the functions are static, the model's
+    untrained arrays and the iterate are arguments), so fits that repeat them (another start,
+    a refit) reuse the program."""
+    objective = lambda t: loss_fn(_to_model(t, static, positive))
+    if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
+        objective = _outside_where_not_finite(objective)
+        value, grad = optax.value_and_grad_from_state(objective)(th, state=state)
+    else:  # a first-order optimiser (Adam, SGD, ...)
+        value, grad = jax.value_and_grad(objective)(th)
+    updates, new_state = optimizer.update(grad, state, th, value=value, grad=grad, value_fn=objective)
+    # The same types out as in, so that every step runs the one compiled program.
+    return _like(optax.apply_updates(th, updates), th), _like(new_state, state), value, _evaluations(new_state)
 
 
 def _outside_where_not_finite(objective: Callable) -> Callable:

@@ -119,3 +119,24 @@ def test_training_an_integer_leaf_is_a_value_error_saying_so():
     p, system = jp.scenes.rope(n=4)
     with pytest.raises(ValueError, match=r"model.forces\[1\].pairs of dtype int32; integer .* cannot be trained"):
         jp.fit(lambda s: jnp.sum(s.force(p) ** 2), system, lambda s: s.forces[1].pairs, steps=1)
+
+
+def test_a_refit_with_the_same_loss_reuses_the_compiled_step_and_its_result():
+    # The step is compiled once per loss function, optimizer and model structure, the start an
+    # argument: a second fit from another start traces the loss no more, and a fit from the
+    # same start repeats the first exactly. Quadratic: L-BFGS reaches the minimum (3, -1).
+    traces = []
+
+    def loss(m):
+        traces.append(1)
+        return (m["a"] - 3.0) ** 2 + 10.0 * (m["b"] + 1.0) ** 2
+
+    where = lambda m: (m["a"], m["b"])
+    first = jp.fit(loss, {"a": jnp.asarray(0.5), "b": jnp.asarray(0.0)}, where, steps=20, positive=False)
+    count = len(traces)
+    second = jp.fit(loss, {"a": jnp.asarray(-2.0), "b": jnp.asarray(4.0)}, where, steps=20, positive=False)
+    again = jp.fit(loss, {"a": jnp.asarray(0.5), "b": jnp.asarray(0.0)}, where, steps=20, positive=False)
+    assert count > 0 and len(traces) == count
+    for r in (first, second):
+        np.testing.assert_allclose([float(r.model["a"]), float(r.model["b"])], [3.0, -1.0], atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(again.losses), np.asarray(first.losses))
