@@ -62,8 +62,9 @@ def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=N
     - `jacobian`: `"dense"`, `"matrix-free"`, or `"auto"` (default): dense for up to 256
         parameters, matrix-free above (see below).
     - `damping`: the first Levenberg–Marquardt damping $\lambda_0$, relative to the diagonal
-        of $J^\top J$ at the start (Marquardt's scaling makes that diagonal 1): `None` (default)
-        for optimistix's 1 with the dense Jacobian and Nielsen's $10^{-3}$ matrix-free. A
+        of $J^\top J$ at the start (with the dense Jacobian, Marquardt's scaling makes that
+        diagonal 1; matrix-free, relative to its mean): `None` (default) for optimistix's 1
+        with the dense Jacobian and Nielsen's $10^{-3}$ matrix-free. A
         start near the minimum (an L-BFGS result whose loss has settled) takes nearly
         Gauss–Newton steps at once with `damping=1e-2`; from far away a small damping costs
         rejected steps. Only for `LevenbergMarquardt` and the matrix-free fit: a `ValueError`

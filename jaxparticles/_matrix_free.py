@@ -65,10 +65,23 @@ def linearised(forward, backward, layout, model, theta):
     return r, linear, pullback
 
 
-def normal_operator(linear, pullback, theta, *, shift=0.0, divide=1.0) -> lx.AbstractLinearOperator:
-    """`v -> (J^T J v + shift v) / divide`, positive semidefinite, for conjugate gradients."""
-    return lx.FunctionLinearOperator(lambda v: (pullback(linear(v))[0] + shift * v) / divide,
+def normal_operator(linear, pullback, theta, *, shift=0.0, divide=1.0, scale=1.0) -> lx.AbstractLinearOperator:
+    """`v -> (D^-1 J^T J D^-1 v + shift v) / divide` with `D = diag(scale)`, positive
+    semidefinite, for conjugate gradients."""
+    return lx.FunctionLinearOperator(lambda v: (pullback(linear(v / scale))[0] / scale + shift * v) / divide,
                                      jax.ShapeDtypeStruct(theta.shape, theta.dtype), lx.positive_semidefinite_tag)
+
+
+@eqx.filter_jit
+def column_norms(forward, layout, model, theta, batch: int = 16):
+    """The Jacobian's column norms $|J e_j|$ `(P,)`, one forward-mode tangent per parameter,
+    `batch` at a time; a column that is zero (a value the residuals do not see) gets 1."""
+    f = lambda th: forward(place(layout, model, th))
+    basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    squares = jax.lax.map(lambda e: jnp.sum(jax.jvp(f, (theta,), (e,))[1] ** 2), basis,
+                          batch_size=min(batch, theta.shape[0]))
+    norms = jnp.sqrt(squares)
+    return jnp.where(jnp.isfinite(norms) & (norms > 0), norms, 1.0)
 
 
 @functools.lru_cache(maxsize=8)

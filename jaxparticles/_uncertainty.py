@@ -28,7 +28,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ._matrix_free import linearised, normal_operator
+from ._matrix_free import column_norms, linearised, normal_operator
 from ._parameters import DENSE_MAX, REVERSE_WARNING, Parameters, residuals_and_jacobian_at, residuals_at
 from ._residuals import TrajectoryResiduals, forward_capable
 
@@ -360,9 +360,10 @@ def standard_errors(residual_fn: Callable, model, where: Callable, entries, *, s
     [`jaxparticles.uncertainty`][] would take a forward pass per value. `entries` are indices
     into the flattened values (the order of `where(model)`, each leaf in C order); `sigma2` and
     `positive` are those of `uncertainty` ($s^2$ estimated as $\chi^2/(n-P)$ by default, 1 for
-    residuals with a known `sigma`). Each solve takes as many products as $J^\top J$'s
-    conditioning needs, to a relative tolerance `rtol` (on the system scaled by
-    $(J^\top J)_{jj}$), at most `max_steps` (an entry whose
+    residuals with a known `sigma`). The solves are Jacobi-preconditioned: they run on
+    $D^{-1} J^\top J D^{-1}$, $D$ the Jacobian's column norms (one forward-mode tangent per
+    value, batched, once per call), so each takes as many products as that scaled matrix's
+    conditioning needs, to a relative tolerance `rtol`, at most `max_steps` (an entry whose
     solve did not converge is NaN, with a warning). A [`jaxparticles.TrajectoryResiduals`][]
     needs an adjoint with a reverse mode (the default); its forward products use
     `diffrax.ForwardMode()`.
@@ -383,10 +384,11 @@ def standard_errors(residual_fn: Callable, model, where: Callable, entries, *, s
     if sigma2 is None:
         sigma2 = 1.0 if getattr(residual_fn, "sigma_known", False) else float(r @ r) / max(n - p, 1)
     solve = _normal_solver(forward, backward, params.layout, rtol, max_steps)
+    d = column_norms(forward, params.layout, model, theta)
     values = np.asarray(params.values(theta), np.float64)
     out = []
     for j in entries:
-        x, ok = solve(model, theta, jnp.zeros(p, theta.dtype).at[int(j)].set(1.0))
+        x, ok = solve(model, theta, d, jnp.zeros(p, theta.dtype).at[int(j)].set(1.0))
         if not bool(ok):
             warnings.warn(f"standard_errors: the conjugate-gradient solve for {params.names[int(j)]} did not converge in "
                           f"{max_steps} steps; its standard error is NaN", stacklevel=2)
@@ -399,14 +401,14 @@ def standard_errors(residual_fn: Callable, model, where: Callable, entries, *, s
 @functools.lru_cache(maxsize=8)
 def _normal_solver(forward, backward, layout, rtol, max_steps):
     @eqx.filter_jit
-    def solve(model, theta, rhs):
+    def solve(model, theta, d, unit):
         _, linear, pullback = linearised(forward, backward, layout, model, theta)
-        # Scaled by c = |J e_j|^2 = (J^T J)_jj, so that the solution's j-th entry is at least 1
-        # (Cauchy-Schwarz) and lineax's elementwise tolerances atol + rtol |y| mean rtol.
-        c = jnp.sum(linear(rhs) ** 2)
-        operator = normal_operator(linear, pullback, theta, divide=c)
-        sol = lx.linear_solve(operator, rhs, lx.CG(rtol=rtol, atol=rtol, max_steps=max_steps), throw=False)
-        return sol.value / c, sol.result == lx.RESULTS.successful
+        # On the scaled matrix D^-1 J^T J D^-1 (D the column norms: a unit diagonal, which is
+        # Jacobi preconditioning), z = (D^-1 J^T J D^-1)^-1 e_j has z_j >= 1 (Cauchy-Schwarz),
+        # so lineax's elementwise tolerances atol + rtol |z| mean rtol; x_j = z_j / d_j^2.
+        operator = normal_operator(linear, pullback, theta, scale=d)
+        sol = lx.linear_solve(operator, unit, lx.CG(rtol=rtol, atol=rtol, max_steps=max_steps), throw=False)
+        return sol.value / (d * d), sol.result == lx.RESULTS.successful
 
     return solve
 
