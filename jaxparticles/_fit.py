@@ -16,7 +16,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from ._parameters import Parameters
+from ._parameters import Parameters, freeze_zeros, thaw_zeros
 from ._serialisation import load, save, saved_header
 
 
@@ -128,7 +128,8 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     # Strongly typed iterates: optax's initial state holds weakly typed scalars that its updates
     # return strongly typed, which would make the step compile three times (once per new type).
     theta, state = _like(theta, theta), _like(state, state)
-    step = lambda th, state: _step(loss_fn, optimizer, positive, static, th, state)
+    frozen = freeze_zeros(static)  # its concrete zeros stay constants of the program
+    step = lambda th, state: _step(loss_fn, optimizer, positive, frozen, th, state)
 
     bar = progress_bar(progress, steps)
     if bar is not None and start:
@@ -239,8 +240,9 @@ def _to_model(theta, static, positive: bool):
 def _step(loss_fn, optimizer, positive, static, th, state):
     """One optimiser step from `th`: `(th, state, loss at th, evaluations)`. Compiled once per
     loss function, optimizer and model structure (the functions are static, the model's
-    untrained arrays and the iterate are arguments), so fits that repeat them (another start,
-    a refit) reuse the program."""
+    untrained arrays and the iterate are arguments, but for their concrete zeros:
+    `freeze_zeros`), so fits that repeat them (another start, a refit) reuse the program."""
+    static = thaw_zeros(static)
     objective = lambda t: loss_fn(_to_model(t, static, positive))
     if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
         objective = _outside_where_not_finite(objective)

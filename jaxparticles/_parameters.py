@@ -7,6 +7,7 @@ and the value stays positive.
 """
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -153,23 +154,63 @@ REVERSE_WARNING = ("the residual function has no forward mode (a jax.custom_vjp 
                    "for one forward pass per parameter")
 
 
-@eqx.filter_jit
 def residuals_and_jacobian_at(forward: Callable, backward: Callable, layout: tuple, model, theta):
     """`(r, J, forward)` of the model with its trained leaves set from `theta` (see
     `jacobian`; `forward` a 0-d boolean array). One program per residual function, layout and
     model structure (the functions and `layout` are static, the model's arrays are not): the
     least-squares steps, the uncertainty and every further fit of the same kind (another noise
-    draw) share it."""
+    draw) share it. The model's concrete zeros are constants of the program (`freeze_zeros`)."""
+    return _residuals_and_jacobian_at(forward, backward, layout, freeze_zeros(model), theta)
+
+
+@eqx.filter_jit
+def _residuals_and_jacobian_at(forward, backward, layout, model, theta):
+    model = thaw_zeros(model)
     value, jac, fwd = jacobian(lambda th: forward(place(layout, model, th)), theta,
                                reverse_fn=lambda th: backward(place(layout, model, th)))
     return value, jac, jnp.asarray(fwd)
 
 
-@eqx.filter_jit
+class _Zero(NamedTuple):
+    """A concrete float array of zeros, by its shape and dtype: hashable, so a compiled program
+    keyed on it holds the zeros as constants."""
+
+    shape: tuple
+    dtype: str
+
+
+def freeze_zeros(tree):
+    """`tree` with each concrete floating-point array that is all zeros replaced by a `_Zero`
+    marker, a static leaf for `eqx.filter_jit`; `thaw_zeros` inside the program puts back NumPy
+    zeros, concrete there. So the forces' specialisations on concrete zeros (a contact without
+    friction skips its friction terms, `AbstractForce.specialize`) hold in a program that takes
+    the model's other arrays as arguments."""
+
+    def freeze(leaf):
+        if isinstance(leaf, jax.core.Tracer) or not eqx.is_array(leaf) or not jnp.issubdtype(leaf.dtype, jnp.inexact):
+            return leaf
+        value = concrete(leaf)
+        return _Zero(tuple(value.shape), str(value.dtype)) if value is not None and not np.any(value) else leaf
+
+    return jtu.tree_map(freeze, tree)
+
+
+def thaw_zeros(tree):
+    """The inverse of `freeze_zeros`."""
+    return jtu.tree_map(lambda leaf: np.zeros(leaf.shape, leaf.dtype) if isinstance(leaf, _Zero) else leaf, tree,
+                        is_leaf=lambda leaf: isinstance(leaf, _Zero))
+
+
 def residuals_at(fn: Callable, layout: tuple, model, theta):
     """`fn` of the model with its trained leaves set from `theta`, compiled once per residual
-    function and layout (both static; the model's arrays are arguments)."""
-    return fn(place(layout, model, theta))
+    function and layout (both static; the model's arrays are arguments, but for its concrete
+    zeros, `freeze_zeros`)."""
+    return _residuals_at(fn, layout, freeze_zeros(model), theta)
+
+
+@eqx.filter_jit
+def _residuals_at(fn, layout, model, theta):
+    return fn(place(layout, thaw_zeros(model), theta))
 
 
 def has_forward_mode(fn: Callable, theta) -> bool:
