@@ -161,17 +161,17 @@ def fit_least_squares(residual_fn: Callable, model, where: Callable, *, solver=N
         if bar is not None:
             bar.set_postfix(chi2=f"{float(chi2):.4e}", refresh=False)
             bar.update(1)
-        if bool(done) or near:
+        # The solver's own tolerance also stops steps that a small trust region keeps short
+        # away from the minimum: then go on while steps remain, unless the region collapsed.
+        distance = float(np.sqrt(max(float(decrement), 0.0) / s2)) if np.isfinite(float(decrement)) else float("inf")
+        collapsed = radius is not None and float(radius) <= float(jnp.finfo(params.dtype).eps)
+        if near or (bool(done) and (distance <= 10 * tol or collapsed or result != optx.RESULTS.successful)):
             break
     if bar is not None and bar is not progress:
         bar.close()
-    # A trust region shrunk to nothing ends with a zero step, which the solver's tolerance on
-    # the change of the iterate counts as converged: it is not.
-    collapsed = radius is not None and float(radius) <= float(jnp.finfo(params.dtype).eps)
-    # The solver's own tolerance (a small change of the iterate and of the residuals) is also
-    # met by steps a small trust region keeps short far from the minimum: it counts as
-    # converged only where the Gauss-Newton step left is within 10 tol standard errors.
-    distance = float(np.sqrt(max(float(decrement), 0.0) / s2)) if np.isfinite(float(decrement)) else float("inf")
+    # The solver's own tolerance (a small change of the iterate and of the residuals) counts
+    # as converged only where the Gauss-Newton step left is within 10 tol standard errors, and
+    # not after a trust region shrunk to nothing (its zero step meets that tolerance).
     solver_stop = bool(done) and bool(result == optx.RESULTS.successful) and not collapsed
     converged = bool(near or (solver_stop and distance <= 10 * tol))
     if converged:

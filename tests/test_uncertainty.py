@@ -289,18 +289,22 @@ def test_bad_input_names_the_field(x64):
 
 
 def test_a_solver_tolerance_met_far_from_the_minimum_is_not_convergence(x64):
-    # A loose solver tolerance stops Levenberg-Marquardt after its first damped step on a linear
-    # model, half way to the minimum: the Gauss-Newton step left is the rest of the way, many
-    # standard errors long, so the fit says it has not converged, and why.
+    # A loose solver tolerance is met after Levenberg-Marquardt's first damped step on a linear
+    # model, half way to the minimum: the fit goes on (the Gauss-Newton step left is many
+    # standard errors long) to the minimum; stopped there by steps=2, it says it has not
+    # converged, and why.
     where = lambda m: (m["a"], m["b"])
+    start = {"a": jnp.asarray(0.0), "b": jnp.zeros(2)}
     loose = optx.LevenbergMarquardt(rtol=1e3, atol=1e3)
-    with pytest.warns(UserWarning, match="the solver's tolerance was met, but the Gauss-Newton step"):
-        fit = jp.fit_least_squares(_linear, {"a": jnp.asarray(0.0), "b": jnp.zeros(2)}, where, positive=False,
-                                   solver=loose)
     exact = np.linalg.lstsq(X, Y, rcond=None)[0]
-    got = np.concatenate([np.atleast_1d(fit.model["a"]), fit.model["b"]])
-    assert not fit.converged and "not at a minimum" in fit.message
-    assert np.max(np.abs(got - exact) / np.abs(exact)) > 0.1
+    values = lambda fit: np.concatenate([np.atleast_1d(fit.model["a"]), fit.model["b"]])
+    fit = jp.fit_least_squares(_linear, start, where, positive=False, solver=loose, tol=1e-9)
+    assert fit.converged
+    np.testing.assert_allclose(values(fit), exact, rtol=1e-8)
+    with pytest.warns(UserWarning, match="the solver's tolerance was met, but the Gauss-Newton step"):
+        short = jp.fit_least_squares(_linear, start, where, positive=False, solver=loose, steps=2)
+    assert not short.converged and "not at a minimum" in short.message
+    assert np.max(np.abs(values(short) - exact) / np.abs(exact)) > 0.1
 
 
 @pytest.fixture(scope="module")
