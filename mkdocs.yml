@@ -58,6 +58,7 @@ nav:
       - Contact: guides/contact.md
       - Hard constraints: guides/constraints.md
       - Solvers and stiffness: guides/solvers.md
+      - Triangle cloth: guides/cloth.md
       - Fitting: guides/fitting.md
       - Data in and out: guides/data.md
       - Speed: guides/speed.md

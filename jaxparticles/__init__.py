@@ -56,6 +56,10 @@ from ._forces.base import (
 )
 from ._forces.contact import SoftSpheres as SoftSpheres
 from ._forces.constraint import Coincidence as Coincidence, Constraint as Constraint, Distance as Distance
+from ._forces.constraint import AbstractRowBehaviour as AbstractRowBehaviour
+from ._forces.cloth import BendCondition as BendCondition, ShearCondition as ShearCondition
+from ._forces.cloth import StretchCondition as StretchCondition, dihedral_angle as dihedral_angle
+from ._forces.cloth import hinges as mesh_hinges
 from ._constraints import HardConstraint as HardConstraint
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential

@@ -113,6 +113,102 @@ def cloth(
     return p, System(forces)
 
 
+def cloth_mesh(
+    nx: int = 16,
+    ny: int = 16,
+    size: float = 1.0,
+    mass: float = 0.5,
+    *,
+    vertices=None,
+    triangles=None,
+    uv=None,
+    height: float = 0.0,
+    stretch=(1e3, 1e3),
+    shear=1e2,
+    bend=1e-3,
+    stretch_damping=0.1,
+    shear_damping=0.1,
+    bend_damping=0.0,
+    pinned=None,
+    gravity: float = 9.81,
+    hessian_mode: str = "projected",
+):
+    r"""A triangle-mesh cloth with Baraff–Witkin stretch and shear and discrete-shell bending
+    (`jaxparticles._forces.cloth`), under gravity along -z.
+
+    From a grid (default): an `nx * ny` square of side `size` (m) in the horizontal plane
+    `z = height`, vertex `(i, j)` (column `i` along x, row `j` along y) at index `j * nx + i`,
+    each cell split into two right triangles along the same diagonal; its rest-space
+    coordinates are its rest positions, `uv = (x, y)`, so u (the warp) runs along x and v (the
+    weft) along y. Or from your own `vertices` `(N, 3)`, `triangles` `(T, 3)` and `uv` `(N, 2)`
+    (m); the rest shape is then the vertices as given (their bending rest angles included).
+
+    The materials are per unit area, so the same cloth behaves alike at any resolution:
+
+    - `stretch`: `(warp, weft)` membrane stiffness (N/m; a scalar for both): a triangle of rest
+      area $a$ gets the stiffness $Y / a$ on its `StretchCondition` $c = a(|w| - 1)$, an
+      energy $	frac{Y}{2}\, a\, (|w| - 1)^2$;
+    - `shear`: shear stiffness $G$ (N/m), likewise on $c = a\, w_u \cdot w_v$;
+    - `bend`: bending stiffness $k$ (J) of the `BendCondition` on every interior edge;
+    - `stretch_damping`, `shear_damping` (N·s/m, per unit area like the stiffness) and
+      `bend_damping` (J·s): the conditions' damping $	frac{k_d}{2}\dot c\cdot\dot c$;
+    - `hessian_mode`: the `Constraint`s' linearisation in implicit steps.
+
+    Masses are lumped: each vertex gets a third of its triangles' rest area, scaled so the
+    total is `mass` (kg). `pinned`: vertex indices held still (default none). Returns
+    `(Particles, System)` with forces `(Gravity, Constraint[warp], Constraint[weft],
+    Constraint[shear], Constraint[bend])` (no bending constraint for a mesh without interior
+    edges). Bad meshes (a repeated vertex, a triangle of zero rest area, an index out of range,
+    an edge of three triangles) are a `ValueError` naming the triangle or edge.
+    """
+    from ._forces.cloth import BendCondition, ShearCondition, StretchCondition, hinges
+    from ._forces.constraint import Constraint
+
+    if vertices is None:
+        if triangles is not None or uv is not None:
+            raise ValueError("cloth_mesh: give vertices, triangles and uv together, or none of them for the grid")
+        if nx < 2 or ny < 2:
+            raise ValueError(f"cloth_mesh: nx and ny must be >= 2, got {nx}, {ny}")
+        h = size / (max(nx, ny) - 1)
+        i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+        x = np.stack([i.ravel() * h, j.ravel() * h, np.full(nx * ny, float(height))], axis=1)
+        idx = np.arange(nx * ny).reshape(ny, nx)
+        a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+        tri = np.concatenate([np.stack([a, b, d], axis=1), np.stack([a, d, c], axis=1)])
+        rest_uv = x[:, :2]
+    else:
+        if triangles is None or uv is None:
+            raise ValueError("cloth_mesh: vertices need their triangles and uv")
+        x = np.asarray(vertices, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 3 or not np.all(np.isfinite(x)):
+            raise ValueError(f"cloth_mesh.vertices: expected finite positions of shape (N, 3), got {x.shape}")
+        tri = np.asarray(triangles)
+        rest_uv = np.asarray(uv, dtype=np.float64)
+        if rest_uv.shape != (x.shape[0], 2):
+            raise ValueError(f"cloth_mesh.uv: expected shape ({x.shape[0]}, 2), one (u, v) per vertex, got {rest_uv.shape}")
+    warp = StretchCondition(tri, rest_uv, 0)
+    weft = StretchCondition(tri, rest_uv, 1)
+    shear_c = ShearCondition(tri, rest_uv)
+    area = np.asarray(warp.area)
+    k_u, k_v = (stretch, stretch) if np.ndim(stretch) == 0 else stretch
+    c_u, c_v = (stretch_damping, stretch_damping) if np.ndim(stretch_damping) == 0 else stretch_damping
+    per_area = lambda value: jnp.asarray(value) / jnp.asarray(area, jnp.asarray(1.0).dtype)
+    forces = [_gravity(3, gravity),
+              Constraint(warp, tri, per_area(k_u), per_area(c_u), hessian_mode=hessian_mode),
+              Constraint(weft, tri, per_area(k_v), per_area(c_v), hessian_mode=hessian_mode),
+              Constraint(shear_c, tri, per_area(shear), per_area(shear_damping), hessian_mode=hessian_mode)]
+    hinge = hinges(tri)
+    if len(hinge):
+        forces.append(Constraint(BendCondition(hinge, x), hinge, bend, bend_damping, hessian_mode=hessian_mode))
+    lumped = np.zeros(x.shape[0])
+    np.add.at(lumped, tri.ravel(), np.repeat(area / 3.0, 3))
+    if np.any(lumped <= 0):
+        raise ValueError(f"cloth_mesh: vertex {int(np.argmin(lumped))} belongs to no triangle (it would have no mass)")
+    masses = mass * lumped / lumped.sum()
+    p = Particles(jnp.asarray(x), m=jnp.asarray(masses), pinned=None if pinned is None else jnp.asarray(pinned))
+    return p, System(forces)
+
+
 _LATTICE_OFFSETS = np.array([
     (1, 0, 0), (0, 1, 0), (0, 0, 1),  # edges
     (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1),  # face diagonals

@@ -1,3 +1,4 @@
+import abc
 from typing import ClassVar
 
 import equinox as eqx
@@ -38,10 +39,31 @@ class Distance(eqx.Module):
         return safe_norm(xs[0] - xs[1]) - self.r
 
 
+class AbstractRowBehaviour(eqx.Module):
+    """A behaviour function with parameters of its own for every row of a constraint's `(M, k)`
+    indices (e.g. a triangle's rest shape): each array leaf has leading dimension `M`, and
+    `__call__(xs)` is written for one row, its leaves without that dimension, and positions
+    `xs` `(k, d)`. A [`jaxparticles.Constraint`][] maps it over its rows with them."""
+
+    @abc.abstractmethod
+    def __call__(self, xs):
+        """The behaviour `c` of one row's positions `xs` `(k, d)`."""
+
+
 def row_axes(fn, indices, owner: str):
     """`jax.vmap`'s `in_axes` for `fn` over the rows of `(M, k)` `indices`: `None` (every row
-    shares `fn`), or, for a [`jaxparticles.Distance`][] with one length per row, its `r` mapped
-    over the rows. Raises `ValueError` naming `owner` for a length of any other shape."""
+    shares `fn`), or, for a [`jaxparticles.Distance`][] with one length per row or an
+    `AbstractRowBehaviour`, its leaves mapped over the rows. Raises `ValueError` naming `owner`
+    for a leaf of any other shape."""
+    if isinstance(fn, AbstractRowBehaviour):
+        if indices.ndim != 2:
+            raise ValueError(f"{owner}.indices: {type(fn).__name__} has one set of parameters per row; expected (M, k) "
+                             f"indices, got shape {indices.shape}")
+        for leaf in jax.tree.leaves(fn):
+            if jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != indices.shape[0]:
+                raise ValueError(f"{owner}.fn: {type(fn).__name__} has a leaf of shape {jnp.shape(leaf)}; expected a "
+                                 f"leading dimension of {indices.shape[0]}, one per row of the indices")
+        return jax.tree.map(lambda _: 0, fn)
     if not isinstance(fn, Distance):
         return None
     r_shape = jnp.shape(fn.r)

@@ -1,0 +1,132 @@
+"""Triangle-mesh cloth: Baraff–Witkin's stretch and shear conditions and discrete-shell bending
+against their closed forms, on a flat sheet, a uniform stretch and a cylinder; bad meshes; and
+finite forces and gradients where a triangle collapses."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxparticles as jp
+
+
+def _energies(system, x):
+    """Each constraint's energy at positions `x` (the gravity's left out)."""
+    return [float(f.potential_energy(x, None, 0.0)) for f in system.forces[1:]]
+
+
+def test_a_flat_sheet_at_rest_has_no_elastic_energy_and_no_in_plane_force(x64):
+    p, system = jp.scenes.cloth_mesh(6, 5, size=0.8)
+    np.testing.assert_allclose(_energies(system, p.x), 0.0, atol=1e-24)
+    force = system.force(p) - p.m[:, None] * jnp.array([0.0, 0.0, -9.81])
+    np.testing.assert_allclose(force, 0.0, atol=1e-10)
+    # Lumped masses: a third of each triangle's area, summing to the mass.
+    assert float(jnp.sum(p.m)) == pytest.approx(0.5, rel=1e-12)
+
+
+def test_stretch_and_shear_energies_of_a_uniform_deformation_are_the_closed_forms(x64):
+    # x = F (u, v, 0) with F = [[s_u, g], [0, s_v]] in the plane: every triangle has
+    # w_u = (s_u, 0), w_v = (g, s_v), so with stiffness Y / a per triangle the warp energy is
+    # Σ Y/2 a (s_u - 1)^2 = Y/2 A (s_u - 1)^2 (A the total rest area), the weft
+    # Y/2 A (|w_v| - 1)^2, the shear G/2 A (w_u·w_v)^2 = G/2 A (s_u g)^2; bending stays 0.
+    p, system = jp.scenes.cloth_mesh(5, 4, size=0.6, stretch=(300.0, 700.0), shear=40.0)
+    s_u, s_v, g = 1.1, 0.95, 0.07
+    uv = np.asarray(p.x[:, :2])
+    x = jnp.asarray(np.stack([s_u * uv[:, 0] + g * uv[:, 1], s_v * uv[:, 1], np.zeros(len(uv))], axis=1))
+    area = 0.6 * 0.6 * (3 / 4)  # the 5 x 4 grid spans 0.6 x 0.45 m
+    warp, weft, shear, bend = _energies(system, x)
+    assert warp == pytest.approx(300.0 / 2 * area * (s_u - 1) ** 2, rel=1e-10)
+    assert weft == pytest.approx(700.0 / 2 * area * (np.hypot(g, s_v) - 1) ** 2, rel=1e-10)
+    assert shear == pytest.approx(40.0 / 2 * area * (s_u * g) ** 2, rel=1e-10)
+    assert bend == pytest.approx(0.0, abs=1e-20)
+
+
+def _cylinder(nu, nv, radius, length):
+    """A rectangle of `nu x nv` vertices (arc length 2 pi R / 3 around, `length` along the axis
+    y) rolled onto a cylinder of `radius`: vertex angles phi = u / R on the circle."""
+    width = 2 * np.pi * radius / 3
+    u, v = np.meshgrid(np.linspace(0, width, nu), np.linspace(0, length, nv))
+    u, v = u.ravel(), v.ravel()
+    rolled = np.stack([radius * np.sin(u / radius), v, radius * (1 - np.cos(u / radius))], axis=1)
+    flat = np.stack([u, v, np.zeros_like(u)], axis=1)
+    return flat, rolled, np.stack([u, v], axis=1), width
+
+
+@pytest.mark.parametrize("nu", [7, 13, 25, 49])
+def test_bending_on_a_cylinder_is_the_discrete_closed_form_and_converges_to_the_smooth_one(x64, nu):
+    # The flat rectangle (rest) rolled onto a cylinder of radius R: every axial edge is a
+    # hinge of the regular polygon, its dihedral angle exactly phi = du / R; diagonal and
+    # circumferential edges stay unbent. With w = l^2 / (A1 + A2) = l / du per axial hinge,
+    # E = k/2 (nu - 2)(nv - 1) (l / du) phi^2, which tends to the smooth k/2 ∫ (2H)^2 dA =
+    # k/2 A / R^2 as (nu - 2)/(nu - 1) -> 1.
+    R, length, nv, k = 0.3, 0.5, 5, 2e-3
+    flat, rolled, uv, width = _cylinder(nu, nv, R, length)
+    idx = np.arange(nu * nv).reshape(nv, nu)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    triangles = np.concatenate([np.stack([a, b, d], axis=1), np.stack([a, d, c], axis=1)])
+    _, system = jp.scenes.cloth_mesh(vertices=flat, triangles=triangles, uv=uv, bend=k)
+    bending = system.forces[4]
+    energy = float(bending.potential_energy(jnp.asarray(rolled), None, 0.0))
+    du, dl = width / (nu - 1), length / (nv - 1)
+    closed = k / 2 * (nu - 2) * (nv - 1) * (dl / du) * (du / R) ** 2
+    assert energy == pytest.approx(closed, rel=1e-9)
+    smooth = k / 2 * width * length / R**2
+    assert energy / smooth == pytest.approx((nu - 2) / (nu - 1), rel=1e-9)
+    angles = np.asarray(jax.vmap(jp.dihedral_angle)(jnp.asarray(rolled[np.asarray(bending.indices)])))
+    assert np.sum(np.abs(angles) > 1e-9) == (nu - 2) * (nv - 1)  # only the axial hinges bend
+
+
+def test_the_dihedral_angle_is_signed_and_the_rest_angle_is_kept(x64):
+    # A hinge folded by +-60 degrees about its edge, and a mesh built folded: its rest angle is
+    # its own, so its bending energy is 0 there and grows when it is flattened.
+    x = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0]])
+    for angle in (np.pi / 3, -np.pi / 3):
+        folded = x.copy()
+        folded[3] = [0.5, -np.cos(angle), np.sin(angle)]
+        assert abs(float(jp.dihedral_angle(jnp.asarray(folded)))) == pytest.approx(np.pi / 3, rel=1e-12)
+    up = x.copy()
+    up[3] = [0.5, -np.cos(np.pi / 3), np.sin(np.pi / 3)]
+    down = x.copy()
+    down[3] = [0.5, -np.cos(np.pi / 3), -np.sin(np.pi / 3)]
+    assert float(jp.dihedral_angle(jnp.asarray(up))) == pytest.approx(-float(jp.dihedral_angle(jnp.asarray(down))))
+    tri = np.array([[0, 1, 2], [1, 0, 3]])
+    _, system = jp.scenes.cloth_mesh(vertices=up, triangles=tri, uv=x[:, :2], bend=1.0)
+    bending = system.forces[4]
+    assert float(bending.potential_energy(jnp.asarray(up), None, 0.0)) == pytest.approx(0.0, abs=1e-24)
+    assert float(bending.potential_energy(jnp.asarray(x), None, 0.0)) > 0.1
+
+
+def test_a_collapsed_or_inverted_triangle_gives_finite_forces_and_gradients(x64):
+    # All three vertices of a triangle at one point, and a triangle turned inside out: the
+    # forces, and the gradient of a loss of them with respect to the stiffnesses, are finite.
+    p, system = jp.scenes.cloth_mesh(4, 4, size=0.3, bend=1e-2)
+    x = p.x.at[1].set(p.x[0]).at[5].set(p.x[0])  # triangle (0, 1, 5) collapsed
+    x = x.at[10].set(2 * x[11] - x[10])  # a vertex pushed through its neighbour
+    where = lambda s: tuple(f.stiffness for f in s.forces[1:])
+
+    def loss(ks):
+        s = eqx.tree_at(where, system, ks)
+        return jnp.sum(s.force(jp.Particles(x, p.v, p.m)) ** 2)
+
+    ks = where(system)
+    assert bool(jnp.all(jnp.isfinite(system.force(jp.Particles(x, p.v, p.m)))))
+    grads = jax.grad(loss)(ks)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
+
+
+def test_bad_meshes_name_the_triangle():
+    uv = np.array([[0.0, 0], [1, 0], [0, 1], [2, 0]])
+    x = np.concatenate([uv, np.zeros((4, 1))], axis=1)
+    with pytest.raises(ValueError, match=r"triangle 1 \[1, 1, 2\] repeats a vertex"):
+        jp.scenes.cloth_mesh(vertices=x, triangles=[[0, 1, 2], [1, 1, 2]], uv=uv)
+    with pytest.raises(ValueError, match=r"triangle 1 \[0, 1, 3\] has zero rest area"):
+        jp.scenes.cloth_mesh(vertices=x, triangles=[[0, 1, 2], [0, 1, 3]], uv=uv)
+    with pytest.raises(ValueError, match=r"vertex indices must lie in 0..3"):
+        jp.scenes.cloth_mesh(vertices=x, triangles=[[0, 1, 4]], uv=uv)
+    with pytest.raises(ValueError, match=r"the edge \(0, 1\) belongs to 3 triangles"):
+        jp.mesh_hinges(np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]]))
+    with pytest.raises(ValueError, match=r"cloth_mesh.uv: expected shape \(4, 2\)"):
+        jp.scenes.cloth_mesh(vertices=x, triangles=[[0, 1, 2]], uv=uv[:3])
+    with pytest.raises(ValueError, match="StretchCondition.axis"):
+        jp.StretchCondition(np.array([[0, 1, 2]]), uv, axis=2)
