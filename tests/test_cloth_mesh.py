@@ -128,5 +128,7 @@ def test_bad_meshes_name_the_triangle():
         jp.mesh_hinges(np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]]))
     with pytest.raises(ValueError, match=r"cloth_mesh.uv: expected shape \(4, 2\)"):
         jp.scenes.cloth_mesh(vertices=x, triangles=[[0, 1, 2]], uv=uv[:3])
+    with pytest.raises(ValueError, match=r"BendCondition.hinge_indices: vertex indices must lie in 0..3"):
+        jp.BendCondition(np.array([[0, 1, 2, 4]]), x)
     with pytest.raises(ValueError, match="StretchCondition.axis"):
         jp.StretchCondition(np.array([[0, 1, 2]]), uv, axis=2)

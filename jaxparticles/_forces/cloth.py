@@ -26,18 +26,25 @@ from .._validation import concrete
 from .constraint import AbstractRowBehaviour
 
 
+def _checked(indices, index_name: str, k: int, points, point_name: str, d: int, owner: str):
+    """`indices` `(M, k)` and finite `points` `(N, d)` as NumPy arrays, the indices within
+    `0..N-1` (JAX would clamp them silently); else a `ValueError` naming the field."""
+    idx = np.asarray(indices)
+    pts = np.asarray(points, dtype=np.float64)
+    if idx.ndim != 2 or idx.shape[1] != k:
+        raise ValueError(f"{owner}.{index_name}: expected shape (M, {k}), got {idx.shape}")
+    if pts.ndim != 2 or pts.shape[1] != d or not np.all(np.isfinite(pts)):
+        raise ValueError(f"{owner}.{point_name}: expected finite values of shape (N, {d}), got shape {pts.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= pts.shape[0]):
+        raise ValueError(f"{owner}.{index_name}: vertex indices must lie in 0..{pts.shape[0] - 1}")
+    return idx, pts
+
+
 def rest_frames(triangles, uv, owner: str):
     """`(inverse, area)`: each triangle's inverse rest-space edge matrix `(T, 2, 2)` and rest
     area `(T,)` from its vertices' `uv` `(N, 2)`. Raises `ValueError` naming the first triangle
     with a repeated vertex or zero rest area."""
-    tri = np.asarray(triangles)
-    uv = np.asarray(uv, dtype=np.float64)
-    if tri.ndim != 2 or tri.shape[1] != 3:
-        raise ValueError(f"{owner}.triangles: expected shape (T, 3), got {tri.shape}")
-    if uv.ndim != 2 or uv.shape[1] != 2 or not np.all(np.isfinite(uv)):
-        raise ValueError(f"{owner}.uv: expected finite rest-space coordinates of shape (N, 2), got shape {uv.shape}")
-    if tri.size and (tri.min() < 0 or tri.max() >= uv.shape[0]):
-        raise ValueError(f"{owner}.triangles: vertex indices must lie in 0..{uv.shape[0] - 1}")
+    tri, uv = _checked(triangles, "triangles", 3, uv, "uv", 2, owner)
     repeated = (tri[:, 0] == tri[:, 1]) | (tri[:, 1] == tri[:, 2]) | (tri[:, 0] == tri[:, 2])
     if np.any(repeated):
         t = int(np.argmax(repeated))
@@ -172,12 +179,7 @@ class BendCondition(AbstractRowBehaviour):
     rest_angle: Float[Array, " E"]
 
     def __init__(self, hinge_indices, rest_x, rest_angle=None):
-        h = np.asarray(hinge_indices)
-        x = np.asarray(rest_x, dtype=np.float64)
-        if h.ndim != 2 or h.shape[1] != 4:
-            raise ValueError(f"BendCondition.hinge_indices: expected shape (E, 4), got {h.shape}")
-        if x.ndim != 2 or x.shape[1] != 3 or not np.all(np.isfinite(x)):
-            raise ValueError(f"BendCondition.rest_x: expected finite rest positions of shape (N, 3), got {x.shape}")
+        h, x = _checked(hinge_indices, "hinge_indices", 4, rest_x, "rest_x", 3, "BendCondition")
         e = x[h[:, 1]] - x[h[:, 0]]
         a1 = 0.5 * np.linalg.norm(np.cross(e, x[h[:, 2]] - x[h[:, 0]]), axis=1)
         a2 = 0.5 * np.linalg.norm(np.cross(x[h[:, 3]] - x[h[:, 0]], e), axis=1)
