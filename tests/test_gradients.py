@@ -36,10 +36,10 @@ def test_gradient_matches_finite_differences(x64, solver):
     args = _args()
     both = value_and_derivative(lambda *a: _loss(*a, solver), argnums=tuple(range(5)))
     grads = both(*args)[1]
-    # Central differences of float64 losses (about 25 here) at a step eps carry rounding errors
-    # of about 1e-16 |L| / eps: at eps = 1e-6 that is 1e-9 to 2e-8, at the tolerance below, and
-    # on some CPUs above it. A step of 1e-4 of each value (at least 1e-4) puts it near 1e-11,
-    # and the truncation error (eps^2 f''' / 6) lower still.
+    # Central differences of a float64 loss L at a step eps carry rounding errors of about
+    # 1e-16 |L| / eps: at eps = 1e-6 they reach 2e-8 on the stiffness, above the tolerance
+    # below. A step of 1e-4 of each value (at least 1e-4) puts them at 1e-10 or below, with
+    # the truncation error (eps^2 f''' / 6) smaller still.
     for wrt, name in enumerate(["stiffness", "damping", "mass", "x0", "v0"]):
         eps = 1e-4 * np.maximum(np.abs(np.asarray(args[wrt])), 1.0)
         fd = central_difference(lambda a: both(*args[:wrt], a, *args[wrt + 1 :])[0], args[wrt], eps=eps)
