@@ -21,8 +21,10 @@ gradients); nothing is hand-differentiated. Three kinds of parts:
 - elements of multi-particle energies (`Constraint` rows): each element's $(kd)\times(kd)$
   Hessian block of its own particles, projected to its positive part by an eigendecomposition
   (or its Gauss–Newton term), `ElementHessian`;
+- colliders other than planes: each particle's $d\times d$ block, projected (a curved
+  surface's penalty is not convex across its normal; `AbstractCollider.hessian`);
 - every other potential and dissipation: the Hessian-vector product of their summed energies
-  (`jax.linearize`), as it is (a collider's penalty energy is convex where it acts);
+  (`jax.linearize`), as it is (a plane's penalty is convex);
 - direct forces (`ForceField`): left out of the matrix (their Jacobian is not symmetric); they
   act through the step's right-hand side, explicitly.
 """
@@ -161,6 +163,13 @@ def damping_blocks(dissipation, l, l_dot, radial: bool) -> _Blocks:
         along = jnp.sum(u * _hessian_times(dissipation, l_dot, u), axis=-1)
         return _RadialBlocks(u, jnp.maximum(along, 0.0), jnp.zeros_like(along))
     return _DenseBlocks(psd_part(_columns(dissipation, l_dot)))
+
+
+def particle_blocks(total, x):
+    """The `d × d` diagonal blocks `(N, d, d)` of the Hessian of `total(x)`, a sum of one term
+    per row of `x` `(N, d)` (so the Hessian is block-diagonal): `d` Jacobian-vector products of
+    its gradient, symmetrised."""
+    return _columns(total, x)
 
 
 def _columns(total, l):

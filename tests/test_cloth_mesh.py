@@ -132,3 +132,44 @@ def test_bad_meshes_name_the_triangle():
         jp.BendCondition(np.array([[0, 1, 2, 4]]), x)
     with pytest.raises(ValueError, match="StretchCondition.axis"):
         jp.StretchCondition(np.array([[0, 1, 2]]), uv, axis=2)
+
+
+def test_the_implicit_midpoint_rule_keeps_an_undamped_cloths_energy_to_second_order(x64):
+    # A 5 x 5 triangle cloth without damping, pinned at two corners, falls and swings for 0.5 s
+    # under the implicit midpoint rule: the largest error of its total energy (kinetic, elastic,
+    # gravitational) over ten saved frames falls by about 4 as the step halves, and is a small
+    # fraction of the energy that changes form.
+    p, system = jp.scenes.cloth_mesh(5, 5, size=0.4, stretch=200.0, shear=20.0, bend=1e-3, stretch_damping=0.0,
+                                     shear_damping=0.0, pinned=[0, 4])
+
+    def energy(x, v):
+        return 0.5 * jnp.sum(p.m[:, None] * v**2) + sum(f.potential_energy(x, p.m, 0.0) for f in system.forces)
+
+    e0, errors = float(energy(p.x, p.v)), []
+    for dt in (1 / 100, 1 / 200, 1 / 400):
+        traj = jp.simulate(system, p, t1=0.5, dt=dt, solver=jp.ImplicitMidpoint(), saveat=jnp.linspace(0.05, 0.5, 10))
+        errors.append(max(abs(float(energy(x, v)) - e0) for x, v in zip(traj.x, traj.v)))
+        kinetic = max(float(0.5 * jnp.sum(p.m[:, None] * v**2)) for v in traj.v)
+    assert errors[0] / errors[1] > 3 and errors[1] / errors[2] > 3
+    assert errors[-1] < 1e-3 * kinetic * 10
+
+
+def test_a_draping_loss_has_the_finite_difference_gradient_in_the_bending_stiffness(x64):
+    # A 4 x 4 cloth with bending dropped onto a ball for 0.3 s of backward-Euler steps: the
+    # gradient of its mean height at the end with respect to the bending stiffness (through the
+    # implicit steps' solves and the contact) equals central differences.
+    p, system = jp.scenes.cloth_mesh(4, 4, size=0.3, height=0.12, bend=5e-3)
+    p = jp.Particles(p.x - jnp.array([0.15, 0.15, 0.0]), p.v, p.m)
+    system = jp.System(system.forces, colliders=[jp.Sphere(jnp.array([0.0, 0.0, 0.0]), 0.1)])
+    where = lambda s: s.forces[4].stiffness
+
+    @jax.jit
+    def loss(k):
+        traj = jp.simulate(eqx.tree_at(where, system, k), p, t1=0.3, dt=1 / 60, solver=jp.ImplicitEuler())
+        return jnp.mean(traj.x[-1, :, 2])
+
+    k = jnp.asarray(5e-3)
+    grad = float(jax.jit(jax.grad(loss))(k))
+    fd = (float(loss(k * (1 + 1e-4))) - float(loss(k * (1 - 1e-4)))) / (2e-4 * float(k))
+    assert abs(grad) > 0
+    assert grad == pytest.approx(fd, rel=1e-5)

@@ -143,3 +143,30 @@ def test_a_stiff_bending_cloth_drapes_over_a_ball_with_large_implicit_steps():
     assert np.all(distance.min(axis=1) > 0.25 - 0.01)
     assert np.all(distance[-5:].min(axis=1) < 0.25 + 0.01)  # lying on the ball at the end
     assert np.max(np.abs(np.asarray(traj.v))) < np.sqrt(2 * 9.81 * 0.9)
+
+
+def test_a_balls_penalty_blocks_are_each_particles_projected_hessian(x64):
+    # Particles inside a ball: the penalty's exact Hessian is block-diagonal and negative
+    # across each normal (-k depth / |x - c|); the linearisation is each 3 x 3 block projected
+    # to its positive part (k n nᵀ here), so positive semi-definite. A plane's stays exact.
+    rng = np.random.default_rng(3)
+    ball = jp.Sphere(jnp.zeros(3), 0.5, stiffness=1e4, damping=2.0, friction=0.5)
+    x = jnp.asarray(rng.normal(size=(6, 3)))
+    x = 0.45 * x / jnp.linalg.norm(x, axis=1, keepdims=True)  # 5 cm deep
+    v = jnp.asarray(rng.normal(size=(6, 3)))
+    lin = _linearisation(ball, x, v)
+    exact = _dense(lambda y: ball.potential_energy(y, None, 0.0), x)
+    expected = np.zeros((18, 18))
+    for i in range(6):
+        w, V = np.linalg.eigh(exact[3 * i:3 * i + 3, 3 * i:3 * i + 3])
+        expected[3 * i:3 * i + 3, 3 * i:3 * i + 3] = (V * np.maximum(w, 0.0)) @ V.T
+        n = np.asarray(x[i]) / np.linalg.norm(np.asarray(x[i]))
+        np.testing.assert_allclose(expected[3 * i:3 * i + 3, 3 * i:3 * i + 3], 1e4 * np.outer(n, n), atol=1e-8)
+    assert np.linalg.eigvalsh(exact).min() < -100.0
+    np.testing.assert_allclose(_matrix(lin.stiffness_mv, x), expected, rtol=1e-10, atol=1e-8)
+    damping = _dense(lambda w: ball.dissipation(x, w, None, 0.0), v)
+    np.testing.assert_allclose(_matrix(lin.damping_mv, v), damping, rtol=1e-10, atol=1e-10)
+    ground = jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]), stiffness=1e4)
+    below = x.at[:, 2].set(-jnp.abs(x[:, 2]))
+    np.testing.assert_allclose(_matrix(_linearisation(ground, below, v).stiffness_mv, below),
+                               _dense(lambda y: ground.potential_energy(y, None, 0.0), below), rtol=1e-12, atol=1e-8)

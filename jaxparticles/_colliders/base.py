@@ -15,6 +15,7 @@ import numpy as np
 from jaxtyping import Array, Float, Scalar
 
 from .._forces.base import AbstractDissipation, AbstractPotential
+from .._hessian import ElementHessian, particle_blocks, psd_part
 from .._numerics import safe_unit
 from .._validation import as_float, concrete
 
@@ -91,7 +92,10 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     are shared here.
     """
 
-    definite_hessian: ClassVar[bool] = True  # a penalty of the penetration depth, convex where it acts
+    definite_hessian: ClassVar[bool] = True  # each particle's block projected (flat colliders: convex)
+    # Whether the signed distance is linear in x (a plane): its penalty is then convex and its
+    # Hessian is taken as it is; a curved surface's is not (see `hessian`).
+    flat: ClassVar[bool] = False
 
     contact: eqx.AbstractVar[Contact]
 
@@ -135,6 +139,23 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
     def potential_energy(self, x, m, t):
         del m, t
         return 0.5 * self.contact.stiffness * jnp.sum(self.depth(x) ** 2)
+
+    def hessian(self, x, v, t, *, reverse_mode=False):
+        r"""The contact's part of an implicit step's matrix, particle by particle. The penalty
+        $\tfrac{k}{2}\delta^2$ of the depth $\delta = -d(x) > 0$ has the Hessian
+        $k(\nabla d \nabla d^\top - \delta\, \nabla^2 d)$; for a ball
+        $\nabla^2 d = (I - n n^\top)/|x - c|$, so a penetrating particle gets $-k\delta/|x - c|$
+        across the normal: negative, and at large $h^2 k$ larger than its mass, which breaks
+        the conjugate gradients down. Each particle's $d \times d$ block (the energy is a sum
+        over particles) is therefore projected to its positive part (`psd_part`); the
+        dissipations' blocks (convex in $v$) are taken as they are. A `flat` collider (a plane)
+        is convex and left to the exact Hessian-vector products (`None`)."""
+        del reverse_mode
+        if self.flat:
+            return None
+        stiff = psd_part(particle_blocks(lambda y: self.potential_energy(y, None, t), x))
+        damp = particle_blocks(lambda w: self.dissipation(x, w, None, t), v)
+        return ElementHessian(jnp.arange(x.shape[0])[:, None], stiff, damp, x.shape[0])
 
     def dissipation(self, x, v, m, t):
         del m, t

@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -47,6 +49,8 @@ class Plane(AbstractCollider):
     **Arguments:** `point` `(d,)` (m), `normal` `(d,)` (nonzero; normalised here), then the
     contact keywords.
     """
+
+    flat: ClassVar[bool] = True  # d is linear in x: the penalty is convex
 
     point: Float[Array, " d"]
     normal_vector: Float[Array, " d"]
