@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
+from helpers import value_and_derivative
 
 
 def _energies(system, x):
@@ -163,13 +164,13 @@ def test_a_draping_loss_has_the_finite_difference_gradient_in_the_bending_stiffn
     system = jp.System(system.forces, colliders=[jp.Sphere(jnp.array([0.0, 0.0, 0.0]), 0.1)])
     where = lambda s: s.forces[4].stiffness
 
-    @jax.jit
     def loss(k):
         traj = jp.simulate(eqx.tree_at(where, system, k), p, t1=0.3, dt=1 / 60, solver=jp.ImplicitEuler())
         return jnp.mean(traj.x[-1, :, 2])
 
+    both = value_and_derivative(loss)  # one program for the gradient and the differences' values
     k = jnp.asarray(5e-3)
-    grad = float(jax.jit(jax.grad(loss))(k))
-    fd = (float(loss(k * (1 + 1e-4))) - float(loss(k * (1 - 1e-4)))) / (2e-4 * float(k))
+    grad = float(both(k)[1])
+    fd = (float(both(k * (1 + 1e-4))[0]) - float(both(k * (1 - 1e-4))[0])) / (2e-4 * float(k))
     assert abs(grad) > 0
     assert grad == pytest.approx(fd, rel=1e-5)
