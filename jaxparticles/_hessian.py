@@ -151,7 +151,7 @@ def stiffness_blocks(energy, l, radial: bool) -> _Blocks:
         positive = r > 0
         across = jnp.where(positive, jnp.sum(gradient * u, axis=-1) / jnp.where(positive, r, 1.0), along)
         return _RadialBlocks(u, jnp.maximum(along, 0.0), jnp.maximum(across, 0.0))
-    return _DenseBlocks(psd_part(_columns(energy, l)))
+    return _DenseBlocks(psd_part(diagonal_blocks(energy, l)))
 
 
 def damping_blocks(dissipation, l, l_dot, radial: bool) -> _Blocks:
@@ -162,17 +162,13 @@ def damping_blocks(dissipation, l, l_dot, radial: bool) -> _Blocks:
         u = safe_unit(l)
         along = jnp.sum(u * _hessian_times(dissipation, l_dot, u), axis=-1)
         return _RadialBlocks(u, jnp.maximum(along, 0.0), jnp.zeros_like(along))
-    return _DenseBlocks(psd_part(_columns(dissipation, l_dot)))
+    return _DenseBlocks(psd_part(diagonal_blocks(dissipation, l_dot)))
 
 
-def particle_blocks(total, x):
-    """The `d × d` diagonal blocks `(N, d, d)` of the Hessian of `total(x)`, a sum of one term
-    per row of `x` `(N, d)` (so the Hessian is block-diagonal): `d` Jacobian-vector products of
-    its gradient, symmetrised."""
-    return _columns(total, x)
-
-
-def _columns(total, l):
+def diagonal_blocks(total, l):
+    """The `d × d` blocks `(..., d, d)` of the Hessian of `total(l)`, a sum of one term per row
+    of `l` `(..., d)` (a pair's separation, a particle's position), so that the Hessian is
+    block-diagonal: `d` Jacobian-vector products of its gradient, symmetrised."""
     d = l.shape[-1]
     eye = jnp.eye(d, dtype=l.dtype)
     cols = [_hessian_times(total, l, jnp.broadcast_to(eye[a], l.shape)) for a in range(d)]
@@ -402,23 +398,29 @@ class ElementHessian(AbstractHessian):
     `(M, k)`) couples its `k` particles by its own $(k d) \times (k d)$ stiffness block $K_e$
     and damping block $C_e$ (`(M, k d, k d)`, symmetric positive semi-definite), added into the
     particles' rows and columns: $K p = \sum_e P_e^\top K_e P_e\, p$ with $P_e$ the gather of
-    its particles. Built by `element_blocks`."""
+    its particles. Built by `element_blocks`. `indices=None`: one element per particle, in
+    order (`(N, d, d)` blocks of an energy that is a sum over particles), applied without a
+    gather or a scatter."""
 
-    indices: Int[Array, "M k"]
+    indices: Int[Array, "M k"] | None
     stiffness: Array
     damping: Array | None
     n: int = eqx.field(static=True)
 
     def _apply(self, blocks, p):
+        if self.indices is None:
+            return jnp.einsum("mij,mj->mi", blocks, p)
         m, k = self.indices.shape
         pe = p[self.indices].reshape(m, -1)
         out = jnp.einsum("mij,mj->mi", blocks, pe).reshape(m, k, p.shape[-1])
         return jnp.zeros_like(p).at[self.indices].add(out)
 
     def _diagonal(self, blocks):
+        d = jnp.diagonal(blocks, axis1=-2, axis2=-1)
+        if self.indices is None:
+            return d
         m, k = self.indices.shape
-        d = jnp.diagonal(blocks, axis1=-2, axis2=-1).reshape(m, k, -1)
-        return jnp.zeros((self.n, d.shape[-1]), d.dtype).at[self.indices].add(d)
+        return jnp.zeros((self.n, d.shape[-1] // k), d.dtype).at[self.indices].add(d.reshape(m, k, -1))
 
     def stiffness_mv(self, p):
         return self._apply(self.stiffness, p)

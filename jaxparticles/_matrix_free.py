@@ -65,10 +65,10 @@ def linearised(forward, backward, layout, model, theta):
     return r, linear, pullback
 
 
-def normal_operator(linear, pullback, theta, *, shift=0.0, divide=1.0, scale=1.0) -> lx.AbstractLinearOperator:
-    """`v -> (D^-1 J^T J D^-1 v + shift v) / divide` with `D = diag(scale)`, positive
-    semidefinite, for conjugate gradients."""
-    return lx.FunctionLinearOperator(lambda v: (pullback(linear(v / scale))[0] / scale + shift * v) / divide,
+def normal_operator(linear, pullback, theta, *, shift=0.0, scale=1.0) -> lx.AbstractLinearOperator:
+    """`v -> D^-1 J^T J D^-1 v + shift v` with `D = diag(scale)`, positive semidefinite, for
+    conjugate gradients."""
+    return lx.FunctionLinearOperator(lambda v: pullback(linear(v / scale))[0] / scale + shift * v,
                                      jax.ShapeDtypeStruct(theta.shape, theta.dtype), lx.positive_semidefinite_tag)
 
 

@@ -10,6 +10,8 @@ traj = jp.simulate(system, p, t1=2.0, dt=1e-3)
 import jax.numpy as jnp
 import numpy as np
 
+from ._forces.cloth import BendCondition, ShearCondition, StretchCondition, hinges
+from ._forces.constraint import Constraint
 from ._forces.drag import Drag
 from ._forces.gravity import Gravity
 from ._forces.grid_springs import GridSprings
@@ -161,9 +163,6 @@ def cloth_mesh(
     edges). Bad meshes (a repeated vertex, a triangle of zero rest area, an index out of range,
     an edge of three triangles) are a `ValueError` naming the triangle or edge.
     """
-    from ._forces.cloth import BendCondition, ShearCondition, StretchCondition, hinges
-    from ._forces.constraint import Constraint
-
     if vertices is None:
         if triangles is not None or uv is not None:
             raise ValueError("cloth_mesh: give vertices, triangles and uv together, or none of them for the grid")

@@ -15,7 +15,7 @@ import numpy as np
 from jaxtyping import Array, Float, Scalar
 
 from .._forces.base import AbstractDissipation, AbstractPotential
-from .._hessian import ElementHessian, particle_blocks, psd_part
+from .._hessian import ElementHessian, diagonal_blocks, psd_part
 from .._numerics import safe_unit
 from .._validation import as_float, concrete
 
@@ -153,9 +153,9 @@ class AbstractCollider(AbstractPotential, AbstractDissipation):
         del reverse_mode
         if self.flat:
             return None
-        stiff = psd_part(particle_blocks(lambda y: self.potential_energy(y, None, t), x))
-        damp = particle_blocks(lambda w: self.dissipation(x, w, None, t), v)
-        return ElementHessian(jnp.arange(x.shape[0])[:, None], stiff, damp, x.shape[0])
+        stiff = psd_part(diagonal_blocks(lambda y: self.potential_energy(y, None, t), x))
+        damp = diagonal_blocks(lambda w: self.dissipation(x, w, None, t), v)
+        return ElementHessian(None, stiff, damp, x.shape[0])
 
     def dissipation(self, x, v, m, t):
         del m, t
