@@ -59,7 +59,7 @@ from ._forces.constraint import Coincidence as Coincidence, Constraint as Constr
 from ._forces.constraint import AbstractRowBehaviour as AbstractRowBehaviour
 from ._forces.cloth import BendCondition as BendCondition, ShearCondition as ShearCondition
 from ._forces.cloth import StretchCondition as StretchCondition, dihedral_angle as dihedral_angle
-from ._forces.cloth import hinges as mesh_hinges
+from ._forces.cloth import hinges as mesh_hinges  # noqa: F401 (re-exported under its public name)
 from ._constraints import HardConstraint as HardConstraint
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential

@@ -39,7 +39,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _kernels
 from ._grid import grid_region
-from ._numerics import safe_norm, safe_unit
+from ._numerics import safe_norm, safe_unit, symmetric_eigh
 
 
 # -- the positive part of a symmetric matrix --------------------------------------------------
@@ -53,16 +53,16 @@ def psd_part(B: Float[Array, "*batch d d"]) -> Float[Array, "*batch d d"]:
     Its derivative is the Daleckii–Krein formula, written with divided differences
     $(\lambda_i^+ - \lambda_j^+)/(\lambda_i - \lambda_j)$, and with the derivative of
     $\max(\lambda, 0)$ where two eigenvalues coincide: finite for repeated eigenvalues, where the
-    derivative of `jnp.linalg.eigh` is not (a spring's two transverse eigenvalues in 3-d are
+    derivative of an eigendecomposition is not (a spring's two transverse eigenvalues in 3-d are
     equal)."""
-    w, V = jnp.linalg.eigh(B)
+    w, V = symmetric_eigh(B)
     return (V * jnp.maximum(w, 0.0)[..., None, :]) @ jnp.swapaxes(V, -1, -2)
 
 
 @psd_part.defjvp
 def _psd_part_jvp(primals, tangents):
     (B,), (dB,) = primals, tangents
-    w, V = jnp.linalg.eigh(B)
+    w, V = symmetric_eigh(B)
     Vt = jnp.swapaxes(V, -1, -2)
     wi, wj = w[..., :, None], w[..., None, :]
     gap = wi - wj

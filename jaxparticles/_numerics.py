@@ -49,3 +49,33 @@ def safe_unit(a, axis=-1):
     # (The inverse norm without keepdims, then expanded: the same expression as in `safe_norm`,
     # so XLA computes it once for a spring's length and direction.)
     return a * jnp.expand_dims(_inverse_norm(jnp.sum(a * a, axis=axis)), axis)
+
+
+# jaxlib's CPU LAPACK kernels (0.10) split a batch of matrices over XLA's intra-op thread pool
+# when its estimated work, 5 n³ flops per n × n symmetric eigendecomposition, reaches 2e5 flops,
+# and then block their pool thread until every piece is done (`ParallelBatchMap`). Two such
+# calls that XLA runs at once (the stiffness blocks of two constraints, of a constraint and a
+# curved collider) can each hold a thread of a two-thread pool waiting for pieces queued
+# behind the other: the program never finishes. Below that size a call runs its whole batch on
+# the thread that made it. So every call here is kept to a quarter of it, the batch taken in
+# pieces one after another (`jax.lax.map`), and `jax.vmap` of it runs sequentially too
+# (`sequential_vmap`), so that batching cannot merge the pieces again. Other work still runs
+# beside it on the pool's other threads.
+_EIGH_WORK_PER_CALL = 50_000
+
+
+@jax.custom_batching.sequential_vmap
+def symmetric_eigh(B):
+    """`(w, V)`: the eigenvalues `(..., n)` (ascending) and eigenvectors `(..., n, n)` of
+    symmetric matrices `B` `(..., n, n)`, as `jnp.linalg.eigh`, computed in pieces small enough
+    that jaxlib's CPU kernel never waits on its thread pool (see the comment above: two
+    concurrent large batched eigendecompositions can deadlock XLA:CPU). No derivative: callers
+    differentiate through their own rules (`jaxparticles._hessian.psd_part`)."""
+    *batch, n, _ = B.shape
+    flat = B.reshape(-1, n, n)
+    piece = max(1, _EIGH_WORK_PER_CALL // (5 * n**3))
+    if flat.shape[0] <= piece:
+        w, V = jnp.linalg.eigh(flat)
+    else:
+        w, V = jax.lax.map(jnp.linalg.eigh, flat, batch_size=piece)
+    return w.reshape(*batch, n), V.reshape(*batch, n, n)

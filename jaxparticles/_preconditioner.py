@@ -250,7 +250,7 @@ def _shift_out(window, value):
 def _ldl(lower):
     """`L` (the `b` entries left of each row's diagonal, `L[i, jj] = L_{i, i-b+jj}`) and `D` of
     the band `lower` `(n, b + 1)` (`A[i, i-b+k]`), row by row (`lax.scan`)."""
-    n, b = lower.shape[0], lower.shape[1] - 1
+    b = lower.shape[1] - 1
     dtype = lower.dtype
     tiny = 1e3 * jnp.finfo(dtype).eps
 

@@ -10,7 +10,6 @@ $\sigma$ is the noise's standard deviation. Their sum of squares is the $\chi^2$
 from collections.abc import Callable
 
 import diffrax
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float

@@ -2,6 +2,9 @@
 own Hessian block, projected to its positive part (or its Gauss–Newton term), against dense
 Hessians of the energies as jax derives them; and a stiff bending cloth stepped implicitly."""
 
+import json
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -170,3 +173,42 @@ def test_a_balls_penalty_blocks_are_each_particles_projected_hessian(x64):
     below = x.at[:, 2].set(-jnp.abs(x[:, 2]))
     np.testing.assert_allclose(_matrix(_linearisation(ground, below, v).stiffness_mv, below),
                                _dense(lambda y: ground.potential_energy(y, None, 0.0), below), rtol=1e-12, atol=1e-8)
+
+
+_CONCURRENT = """
+import json
+import jax, jax.numpy as jnp, numpy as np
+from jaxparticles._hessian import psd_part
+rng = np.random.default_rng(0)
+def sym(m, n):
+    a = rng.normal(size=(m, n, n)).astype(np.float32)
+    return a + np.swapaxes(a, 1, 2)
+mats = [sym(3000, 12), sym(3000, 9), sym(5000, 3)]
+f = jax.jit(lambda *bs: tuple(psd_part(b) for b in bs))
+for _ in range(12):
+    out = jax.block_until_ready(f(*mats))
+g = jax.jit(jax.vmap(psd_part))(mats[1].reshape(2, 1500, 9, 9)).reshape(3000, 9, 9)
+def projected(b):
+    w, v = np.linalg.eigh(b.astype(np.float64))
+    return (v * np.maximum(w, 0)[..., None, :]) @ np.swapaxes(v, -1, -2)
+errors = [float(np.max(np.abs(np.asarray(o) - projected(b))) / np.max(np.abs(b))) for o, b in zip(out, mats)]
+errors.append(float(np.max(np.abs(np.asarray(g) - projected(mats[1]))) / np.max(np.abs(mats[1]))))
+print(json.dumps(errors))
+"""
+
+
+def test_concurrent_large_batched_projections_finish_and_are_exact():
+    # Three large batches of element blocks projected in one program, which XLA:CPU runs at
+    # once (as it does the blocks of a cloth's stretch, bending and collider terms). jaxlib's
+    # batched eigendecomposition would split each over the thread pool and wait on it: with two
+    # threads two such waits deadlock. Run in a subprocess so that a regression fails within
+    # the timeout instead of hanging the suite; each result is the positive part numpy finds
+    # (also under `jax.vmap`).
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # XLA's defaults, as a user has them
+    out = subprocess.run([sys.executable, "-c", _CONCURRENT], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    errors = json.loads(out.stdout.strip().splitlines()[-1])
+    assert max(errors) < 1e-5, errors
