@@ -31,7 +31,11 @@ _HINTS = {
     "nonlinear_divergence": "an implicit step diverged: in jaxparticles.ImplicitMidpoint a step raised the "
     "energy beyond what the forces can supply (energy_rtol=), in jaxparticles.ImplicitEuler(iterations > 1) its "
     "corrections raised the residual, as simplified-Newton corrections do where stiff contact starts within a "
-    "step; use jaxparticles.ImplicitEuler() (one solve a step) or a smaller dt. For diffrax's implicit "
+    "step (use jaxparticles.ImplicitEuler(), one solve a step, or a smaller dt); in jaxparticles.ImplicitEuler "
+    "the particles moved faster than any energy they had allows (energy_rtol=): a stiff energy whose "
+    "linearisation does not hold it, e.g. a behaviour function whose Hessian vanishes at rest such as "
+    "1 - cos(theta) (use one quadratic in its angle, e.g. jaxparticles.BendCondition, or a smaller dt). "
+    "For diffrax's implicit "
     "solvers: a smaller dt, a Newton root finder (root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
     "adaptive stepsize_controller so that diverging steps are retried smaller.",
     "breakdown": "a linear solve broke down or did not converge: in jaxparticles.ImplicitEuler/ImplicitMidpoint, "

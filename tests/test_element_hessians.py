@@ -5,6 +5,7 @@ Hessians of the energies as jax derives them; and a stiff bending cloth stepped 
 import json
 import os
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -146,6 +147,24 @@ def test_a_stiff_bending_cloth_drapes_over_a_ball_with_large_implicit_steps():
     assert np.all(distance.min(axis=1) > 0.25 - 0.01)
     assert np.all(distance[-5:].min(axis=1) < 0.25 + 0.01)  # lying on the ball at the end
     assert np.max(np.abs(np.asarray(traj.v))) < np.sqrt(2 * 9.81 * 0.9)
+
+
+def test_backward_euler_reports_a_bending_energy_its_linearisation_cannot_hold():
+    # The same cloth at k = 1e4: `1 - cos θ` is quartic near flat, so its Hessian (what the
+    # linearised step sees) vanishes where the cloth is flat, and once the ball kinks it the
+    # steps cannot hold it: unchecked, the run went on at speeds of hundreds of m/s. Backward
+    # Euler's energy check fails that step instead: the run is reported (the kinetic energy
+    # exceeded every energy the cloth had), and what was saved before it moves no faster than
+    # the fall allows. (Same program as the test above: the stiffness is a leaf.)
+    p, system = _bending_cloth(16, 1e4)
+    ts = jnp.linspace(0.0, 1.5, 16)[1:]
+    traj = jp.simulate(system, p, t1=1.5, dt=1 / 60, solver=jp.ImplicitEuler(), saveat=ts, throw=False)
+    assert traj.result == diffrax.RESULTS.nonlinear_divergence
+    assert "faster than any energy" in traj.message
+    speed = np.max(np.linalg.norm(np.asarray(traj.v), axis=-1), axis=1)
+    saved = np.isfinite(speed)
+    assert 0 < saved.sum() < len(ts)
+    assert speed[saved].max() < np.sqrt(2 * 9.81 * 0.9)
 
 
 def test_a_balls_penalty_blocks_are_each_particles_projected_hessian(x64):

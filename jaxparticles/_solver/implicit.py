@@ -35,7 +35,7 @@ whose right-hand sides are cotangents or tangents of any size, are as accurate a
 A step that fails is reported, raised or returned by `simulate` like every failure, never
 silently taken: a conjugate-gradient solve that breaks down or does not converge is
 `diffrax.RESULTS.breakdown`; a step of the midpoint rule after which the energy exceeds what the
-solve started with plus what its forces can supply (`energy_rtol`), or a backward-Euler step
+solve started with plus what its forces can supply (`energy_rtol`, both methods), or a backward-Euler step
 whose corrections (`iterations > 1`) left a larger residual than its linearised step, is
 `diffrax.RESULTS.nonlinear_divergence` (corrections diverge where stiff contact starts within a
 step); Newton's method that does not converge (`newton=True`) is
@@ -96,9 +96,10 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     newton_rtol: float | None = None
     newton_atol: float | None = None
     max_newton_steps: int = 16
+    energy_rtol: float = 0.5
 
     def __check_init__(self):
-        for name in ("rtol", "atol", "newton_rtol", "newton_atol"):
+        for name in ("rtol", "atol", "newton_rtol", "newton_atol", "energy_rtol"):
             value = getattr(self, name)
             if value is not None and isinstance(value, (int, float)) and not value > 0:
                 raise ValueError(f"{type(self).__name__}.{name}: expected a tolerance > 0, got {value!r}")
@@ -119,7 +120,37 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         return self.newton
 
     def init(self, terms, t0, t1, y0, args):
-        return None
+        # The energy budget (both methods; see their docstrings): the initial energy (J) and its
+        # size, the energy supplied so far, and the lowest potential energy so far.
+        field = field_of(terms, self)
+        x0, v0 = y0
+        m, free = args
+        u0 = field.potential_energy(x0, m, t0)
+        k0 = _kinetic(v0, m, free)
+        zero = jnp.zeros((), x0.dtype)
+        return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0))
+
+    def _gained(self, e_start, size_start, supplied, u_low, k1, u1):
+        """Whether the state after a step `(k1, u1)` (kinetic, potential energy, J) holds more
+        energy than the budget allows: here the total energy (the midpoint rule's check)."""
+        size = size_start + k1 + jnp.abs(u1)
+        floor = 1e3 * jnp.finfo(k1.dtype).eps * size
+        return (k1 + u1) - e_start - supplied > self.energy_rtol * size + floor
+
+    def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
+        (e_start, size_start), supplied, u_low = solver_state
+        (x0, v0), (x1, v1) = y0, jax.lax.stop_gradient(y1)
+        m, free = args
+        h = t1 - t0
+        xm, vm = 0.5 * (x0 + x1), 0.5 * (v0 + v1)
+        u_then, u1 = field.potential_energy(x1, m, t0), field.potential_energy(x1, m, t1)
+        supplied = supplied + h * jnp.abs(field.direct_power(xm, vm, m, t0 + 0.5 * h)) + jnp.abs(u1 - u_then)
+        k1 = _kinetic(v1, m, free)
+        gained = self._gained(e_start, size_start, supplied, u_low, k1, u1)
+        ok = result == diffrax.RESULTS.successful
+        result = diffrax.RESULTS.where(ok & gained, diffrax.RESULTS.nonlinear_divergence, result)
+        u_low = jnp.where(ok & ~gained, jnp.minimum(u_low, u1), u_low)
+        return ((e_start, size_start), jax.lax.stop_gradient(supplied), jax.lax.stop_gradient(u_low)), result
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del made_jump
@@ -130,11 +161,6 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         ok = result == diffrax.RESULTS.successful
         y1 = jax.tree.map(lambda new, old: jnp.where(ok, new, old), y1, y0)
         return y1, None, dict(y0=y0, y1=y1), solver_state, result
-
-    def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
-        """`(solver_state, result)` after a step's own checks (none here; see
-        `ImplicitMidpoint`)."""
-        return solver_state, result
 
     def _tolerances(self, dtype):
         """`(rtol, atol, newton_rtol, newton_atol)`, defaults from the precision: sqrt(eps)
@@ -381,7 +407,7 @@ def _step_result(cg_failed, gained) -> diffrax.RESULTS:
     converge within `max_cg_steps` (lineax's own `max_steps_reached` would read as the whole
     solve's step budget), else `nonlinear_divergence` where the step's corrections diverged
     (`ImplicitEuler`) or it raised the energy beyond what the forces can supply
-    (`ImplicitMidpoint.energy_rtol`). Newton's own failure (`newton=True`) is
+    (`energy_rtol`). Newton's own failure (`newton=True`) is
     `nonlinear_max_steps_reached`."""
     result = diffrax.RESULTS.where(gained, diffrax.RESULTS.nonlinear_divergence, diffrax.RESULTS.successful)
     return diffrax.RESULTS.where(cg_failed, diffrax.RESULTS.breakdown, result)
@@ -423,6 +449,20 @@ class ImplicitEuler(AbstractImplicitSolver):
         forces implies, $10\,h\,\epsilon\,(|x| K_{ii} + |v| D_{ii} + |f_i|)/(M + \theta h D_{ii}
         + \theta^2 h^2 K_{ii})$ as an RMS (it binds in float32 on stiff systems).
     - `max_newton_steps`: Newton iterations before the step fails. Default 16.
+    - `energy_rtol`: the energy check's tolerance (below), relative to the energies' size.
+        Default 0.5.
+
+    Backward Euler dissipates energy, so the kinetic energy after a step can be at most the
+    solve's initial energy, plus what the forces can have supplied (as for
+    [`jaxparticles.ImplicitMidpoint`][]), less the lowest potential energy reached so far. A
+    step after which it exceeds that by more than `energy_rtol` times the energies' size (the
+    initial kinetic energy and the magnitudes of the initial and lowest potential energies)
+    fails (`diffrax.RESULTS.nonlinear_divergence`, the state left at the last good step). That
+    catches a linearised step that cannot hold a stiff energy its linearisation does not see
+    (e.g. a behaviour function quartic near rest, such as `1 - cos θ`, whose Hessian vanishes
+    where it is flat): such a run speeds up without bound, and is reported, not returned as
+    motion. The potential energy itself may jump for a few steps where stiff contact starts
+    (the linearised step overshoots into it, and dissipates it again): that passes.
     """
 
     theta: ClassVar[float] = 1.0
@@ -431,6 +471,20 @@ class ImplicitEuler(AbstractImplicitSolver):
 
     def order(self, terms):
         return 1
+
+    def _gained(self, e_start, size_start, supplied, u_low, k1, u1):
+        # The kinetic energy against what the budget leaves for it: at most the initial energy
+        # plus the supplied, less the lowest potential energy reached (`u_low`, or `u1` where
+        # lower). Backward Euler's linearised step overshoots into stiff contact where it starts
+        # (the potential energy then jumps many-fold for a few steps, and the step's dissipation
+        # takes it out again, the motion slow throughout); that passes. A step that does not
+        # hold a stiff energy makes the particles move faster than any energy they had: that
+        # fails. The size leaves out the current potential energy, which a diverging step makes
+        # huge.
+        low = jnp.minimum(u_low, u1)
+        size = size_start + jnp.abs(low)
+        floor = 1e3 * jnp.finfo(k1.dtype).eps * size
+        return k1 - (e_start + supplied - low) > self.energy_rtol * size + floor
 
 
 class ImplicitMidpoint(AbstractImplicitSolver):
@@ -456,50 +510,15 @@ class ImplicitMidpoint(AbstractImplicitSolver):
     such a run is reported, not returned as motion — use [`jaxparticles.ImplicitEuler`][] or a
     smaller `dt` there.
 
-    **Arguments:** as for [`jaxparticles.ImplicitEuler`][] (its `iterations` default 2 here),
-    and
-
-    - `energy_rtol`: the energy check's tolerance, relative to the energies' size. Default 0.5
-        (the solvers guide says why).
+    **Arguments:** as for [`jaxparticles.ImplicitEuler`][] (its `iterations` default 2 here;
+    `energy_rtol` default 0.5, the solvers guide says why).
     """
 
     theta: ClassVar[float] = 0.5
     default_iterations: ClassVar[int] = 2
 
-    energy_rtol: float = 0.5
-
-    def __check_init__(self):
-        if isinstance(self.energy_rtol, (int, float)) and not self.energy_rtol > 0:
-            raise ValueError(f"ImplicitMidpoint.energy_rtol: expected a tolerance > 0, got {self.energy_rtol!r}")
-
     def order(self, terms):
         return 2
-
-    def init(self, terms, t0, t1, y0, args):
-        # The energy budget: the initial energy (J) and its size, and the energy supplied so far.
-        field = field_of(terms, self)
-        x0, v0 = y0
-        m, free = args
-        u0 = field.potential_energy(x0, m, t0)
-        k0 = _kinetic(v0, m, free)
-        zero = jnp.zeros((), x0.dtype)
-        return jax.lax.stop_gradient((k0 + u0, k0 + jnp.abs(u0))), zero
-
-    def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
-        (e_start, size_start), supplied = solver_state
-        (x0, v0), (x1, v1) = y0, jax.lax.stop_gradient(y1)
-        m, free = args
-        h = t1 - t0
-        xm, vm = 0.5 * (x0 + x1), 0.5 * (v0 + v1)
-        u_then, u1 = field.potential_energy(x1, m, t0), field.potential_energy(x1, m, t1)
-        supplied = supplied + h * jnp.abs(field.direct_power(xm, vm, m, t0 + 0.5 * h)) + jnp.abs(u1 - u_then)
-        k1 = _kinetic(v1, m, free)
-        size = size_start + k1 + jnp.abs(u1)
-        floor = 1e3 * jnp.finfo(x1.dtype).eps * size
-        gained = (k1 + u1) - e_start - supplied > self.energy_rtol * size + floor
-        ok = result == diffrax.RESULTS.successful
-        result = diffrax.RESULTS.where(ok & gained, diffrax.RESULTS.nonlinear_divergence, result)
-        return ((e_start, size_start), jax.lax.stop_gradient(supplied)), result
 
 
 def _kinetic(v, m, free):
