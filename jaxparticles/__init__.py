@@ -60,6 +60,7 @@ from ._forces.constraint import AbstractRowBehaviour as AbstractRowBehaviour
 from ._forces.cloth import BendCondition as BendCondition, ShearCondition as ShearCondition
 from ._forces.cloth import StretchCondition as StretchCondition, dihedral_angle as dihedral_angle
 from ._forces.cloth import hinges as mesh_hinges  # noqa: F401 (re-exported under its public name)
+from ._forces.self_collision import SelfCollision as SelfCollision, self_collision_neighbors as self_collision_neighbors
 from ._constraints import HardConstraint as HardConstraint
 from ._forces.drag import Drag as Drag
 from ._forces.field import ForceField as ForceField, Potential as Potential

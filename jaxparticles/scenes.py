@@ -7,6 +7,8 @@ traj = jp.simulate(system, p, t1=2.0, dt=1e-3)
 ```
 """
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -14,6 +16,7 @@ from ._forces.cloth import BendCondition, ShearCondition, StretchCondition, hing
 from ._forces.constraint import Constraint
 from ._forces.drag import Drag
 from ._forces.gravity import Gravity
+from ._forces.self_collision import SelfCollision, self_collision_neighbors
 from ._forces.grid_springs import GridSprings
 from ._forces.springs import Springs
 from ._particles import Particles
@@ -134,6 +137,8 @@ def cloth_mesh(
     pinned=None,
     gravity: float = 9.81,
     hessian_mode: str = "projected",
+    thickness=None,
+    self_collision=0.0,
 ):
     r"""A triangle-mesh cloth with Baraff–Witkin stretch and shear and discrete-shell bending
     (`jaxparticles._forces.cloth`), under gravity along -z.
@@ -155,6 +160,12 @@ def cloth_mesh(
     - `stretch_damping`, `shear_damping` (N·s/m, per unit area like the stiffness) and
       `bend_damping` (J·s): the conditions' damping $	frac{k_d}{2}\dot c\cdot\dot c$;
     - `hessian_mode`: the `Constraint`s' linearisation in implicit steps.
+    - `thickness` (m) and `self_collision` (N/m): with a `self_collision` stiffness > 0, a
+      [`jaxparticles.SelfCollision`][] of the mesh within `thickness` is added last, with its
+      neighbour list from [`jaxparticles.self_collision_neighbors`][] (run with
+      `simulate(..., rebuild_every=)` to keep it up to date). The thickness must be > 0 and
+      less than the distance between non-adjacent elements of the rest shape (about 0.7 of a
+      grid's spacing): a `ValueError` otherwise, naming the nearest pair.
 
     Masses are lumped: each vertex gets a third of its triangles' rest area, scaled so the
     total is `mass` (kg). `pinned`: vertex indices held still (default none). Returns
@@ -205,7 +216,28 @@ def cloth_mesh(
         raise ValueError(f"cloth_mesh: vertex {int(np.argmin(lumped))} belongs to no triangle (it would have no mass)")
     masses = mass * lumped / lumped.sum()
     p = Particles(jnp.asarray(x), m=jnp.asarray(masses), pinned=None if pinned is None else jnp.asarray(pinned))
+    if self_collision is not None and np.any(np.asarray(self_collision) != 0):
+        if thickness is None:
+            raise ValueError("cloth_mesh.thickness: self_collision needs a thickness (m)")
+        forces.append(_self_collision(x, tri, thickness, self_collision))
     return p, System(forces)
+
+
+def _self_collision(x, tri, thickness, stiffness):
+    """The mesh's `SelfCollision`, after checking that its rest shape `x` keeps every
+    non-adjacent pair farther apart than `thickness`."""
+    thickness = float(np.asarray(thickness))
+    if not np.isfinite(thickness) or thickness <= 0:
+        raise ValueError(f"cloth_mesh.thickness: expected a finite thickness > 0 (m), got {thickness}")
+    collision = SelfCollision(tri, self_collision_neighbors(x, tri, thickness), thickness, stiffness)
+    rows, ok, gap = eqx.filter_jit(collision._gaps)(jnp.asarray(x, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    gap = np.asarray(gap)
+    if np.any(gap > 0):
+        r = int(np.argmax(gap))
+        raise ValueError(f"cloth_mesh.thickness: {thickness:g} m is more than the rest distance "
+                         f"{thickness - gap[r]:g} m between the non-adjacent elements of vertices "
+                         f"{np.asarray(rows[r]).tolist()}: the cloth would push itself apart at rest")
+    return collision
 
 
 _LATTICE_OFFSETS = np.array([

@@ -1,0 +1,198 @@
+"""Self-collision of triangle meshes (`jp.SelfCollision`): its distances against brute force,
+its candidates against every non-adjacent pair, the rest height of a triangle resting on
+another against its closed form (explicit and implicit steps, and the gradient of that height
+in the stiffness), and a strip piling onto the floor that never passes through itself."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxparticles as jp
+from jaxparticles._forces.self_collision import mesh_edges, point_triangle_distance, segment_distance
+
+
+def _brute_point_triangle(p, a, b, c, n=300):
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    inside = u + v <= 1
+    q = a + u[inside, None] * (b - a) + v[inside, None] * (c - a)
+    return np.min(np.linalg.norm(q - p, axis=1))
+
+
+def _brute_segments(a, b, c, d, n=1200):
+    s = np.linspace(0, 1, n)
+    return np.min(np.linalg.norm((a + s[:, None] * (b - a))[:, None] - (c + s[:, None] * (d - c))[None], axis=-1))
+
+
+def test_distances_match_brute_force_and_stay_finite_where_degenerate(x64):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        p, a, b, c, d = rng.normal(size=(5, 3))
+        # (the brute force's grids resolve the distance to about 1e-5 of these unit sizes)
+        assert abs(float(point_triangle_distance(p, a, b, c)) - _brute_point_triangle(p, a, b, c)) < 5e-5
+        assert abs(float(segment_distance(a, b, c, d)) - _brute_segments(a, b, c, d)) < 5e-5
+    z, ex, ey = jnp.zeros(3), jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 0.1, 0.0])
+    cases = [jax.grad(lambda p: point_triangle_distance(p, z, z, z))(z),  # a collapsed triangle, on it
+             jax.grad(lambda p: point_triangle_distance(p, z, ex, ey))(0.3 * ex + 0.2 * ey),  # on the triangle
+             jax.grad(lambda a: segment_distance(a, a, a, a))(z),  # coincident points
+             jax.grad(lambda a: segment_distance(a, a + ex, a + ey, a + ex + ey))(z)]  # parallel
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in cases)
+    assert abs(float(segment_distance(z, ex, ey, ex + ey)) - 0.1) < 1e-12
+
+
+def _sheet(n=5, size=0.4):
+    """A crumpled `n x n` triangle sheet: random heights on a grid, so layers come near."""
+    p, s = jp.scenes.cloth_mesh(n, n, size=size)
+    tri = np.asarray(s.forces[1].indices)
+    rng = np.random.default_rng(1)
+    x = np.asarray(p.x, np.float64)
+    x = x + rng.normal(scale=0.03, size=x.shape)
+    return x, tri
+
+
+def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness(x64):
+    # The candidates from the neighbour list (triangles and edges listed under their first
+    # vertex) against brute force over every vertex-triangle and edge-edge pair that shares no
+    # vertex: each pair counted once, none missed, adjacent ones left out. Folded onto itself
+    # by a reflection, the sheet has many pairs within the thickness.
+    x, tri = _sheet()
+    x[:, 2] = np.abs(x[:, 0] - 0.2) * 0.3 + x[:, 2]
+    fold = x[:, 0] > 0.2
+    x[fold, 0] = 0.4 - x[fold, 0]  # the right half folded over the left, 1-3 cm apart
+    x[fold, 2] += 0.02
+    h, k = 0.05, 7.0
+    nl = jp.self_collision_neighbors(x, tri, h)
+    collision = jp.SelfCollision(tri, nl, h, k)
+    got = float(collision.potential_energy(jnp.asarray(x), None, 0.0))
+    edges = mesh_edges(tri)
+    expected, pairs = 0.0, 0
+    for p in range(len(x)):
+        for t in tri:
+            if p not in t:
+                d = _point_triangle(x, p, t)
+                expected += 0.5 * k * max(h - d, 0.0) ** 2
+                pairs += d < h
+    for i, e in enumerate(edges):
+        for f in edges[i + 1:]:
+            if not set(e) & set(f):
+                d = float(segment_distance(*(jnp.asarray(x[q]) for q in (*e, *f))))
+                expected += 0.5 * k * max(h - d, 0.0) ** 2
+                pairs += d < h
+    assert pairs > 50
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+    # Flat and at rest, nothing within the thickness: no energy, no force.
+    q, s = jp.scenes.cloth_mesh(5, 5, size=0.4)  # spacing 0.1 m: 0.071 m to the nearest non-adjacent edge
+    flat, ftri = np.asarray(q.x, np.float64), np.asarray(s.forces[1].indices)
+    rest = jp.SelfCollision(ftri, jp.self_collision_neighbors(flat, ftri, 0.05), 0.05, k)
+    assert float(rest.potential_energy(jnp.asarray(flat), None, 0.0)) == 0.0
+
+
+def _point_triangle(x, p, t):
+    return float(point_triangle_distance(*(jnp.asarray(x[q]) for q in (p, *t))))
+
+
+def _resting_triangles(k, m):
+    """A large pinned triangle in z = 0 and a small one 2 cm above its interior (its vertices
+    at least 5 cm inside every edge, so only its three vertices meet the large triangle within
+    the 1 cm thickness), vertex masses `m`, under gravity with drag."""
+    x = np.array([[-1.0, -1.0, 0.0], [1.5, -1.0, 0.0], [-1.0, 1.5, 0.0],
+                  [0.0, 0.0, 0.02], [0.1, 0.0, 0.02], [0.0, 0.1, 0.02]])
+    tri = np.array([[0, 1, 2], [3, 4, 5]])
+    nl = jp.neighbor_list(x, 10.0)  # every pair
+    masses = jnp.array([1.0, 1.0, 1.0, m, m, m])
+    p = jp.Particles(jnp.asarray(x), m=masses, pinned=jnp.array([True, True, True, False, False, False]))
+    system = jp.System([jp.Gravity(jnp.array([0.0, 0.0, -9.81])), jp.Drag(0.4),
+                        jp.SelfCollision(tri, nl, 0.01, k)])
+    return p, system
+
+
+@pytest.mark.parametrize("solver,dt", [(jp.SymplecticEuler(), 1e-3), (jp.ImplicitEuler(), 1 / 60)])
+def test_a_triangle_rests_where_the_repulsion_carries_its_weight(x64, solver, dt):
+    # Each of the small triangle's vertices rests where the repulsion k (h - d) equals its
+    # weight m g: d = h - m g / k above the large triangle, in explicit and implicit steps.
+    # And the gradient of that height in k through the implicit steps is m g / k^2.
+    k, m, h = 100.0, 0.01, 0.01
+    p, system = _resting_triangles(k, m)
+    final = jp.simulate(system, p, 3.0, dt, solver=solver).x[-1]
+    np.testing.assert_allclose(np.asarray(final[3:, 2]), h - m * 9.81 / k, rtol=1e-4)
+    if isinstance(solver, jp.ImplicitEuler):
+        import equinox as eqx
+
+        def height(k):
+            s = eqx.tree_at(lambda s: s.forces[2].stiffness, system, k)
+            return jp.simulate(s, p, 3.0, dt, solver=solver).x[-1, 3, 2]
+
+        np.testing.assert_allclose(float(jax.grad(height)(jnp.asarray(k))), m * 9.81 / k**2, rtol=1e-3)
+
+
+def _strip(collide, nx=4, ny=16, size=0.45, thickness=0.02):
+    """A 4 x 16 triangle strip held nearly upright (tilted 14 degrees), its foot 3 cm above the
+    floor, to fall and pile onto itself."""
+    h = size / (ny - 1)
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny))
+    i, j = i.ravel(), j.ravel()
+    uv = np.stack([i * h, j * h], 1)
+    verts = np.stack([i * h, 0.25 * j * h, 0.03 + 0.97 * j * h], 1)
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    tri = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    p, s = jp.scenes.cloth_mesh(vertices=verts, triangles=tri, uv=uv, mass=0.1, bend=1e-4, stretch=(300.0, 300.0),
+                                shear=30.0)
+    forces = list(s.forces) + ([jp.SelfCollision(tri, jp.neighbor_list(p.x, 10.0), thickness, 1e3)] if collide else [])
+    return p, jp.System(forces, colliders=[jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]))]), tri
+
+
+def _nearest(x, tri):
+    """The smallest distance (m) from any vertex to a triangle it is not part of."""
+    P = np.repeat(np.arange(len(x)), len(tri))
+    T = np.tile(np.arange(len(tri)), len(x))
+    keep = ~np.any(tri[T] == P[:, None], axis=1)
+    P, T = P[keep], T[keep]
+    xs = jnp.asarray(x)
+    return float(jnp.min(jax.vmap(point_triangle_distance)(xs[P], xs[tri[T, 0]], xs[tri[T, 1]], xs[tri[T, 2]])))
+
+
+def test_a_strip_piling_on_the_floor_never_passes_through_itself():
+    # The strip falls onto the floor and folds onto itself (1 s, backward Euler at 4 ms, float32;
+    # its fastest vertex moves under 1 cm a step, half the thickness).
+    # With self-collision no vertex comes nearer than half the thickness to a triangle it is
+    # not part of, at any saved frame; without, layers pass through each other (distance 0).
+    ts = jnp.linspace(0.0, 1.0, 21)[1:]
+    nearest = {}
+    for collide in (True, False):
+        p, system, tri = _strip(collide)
+        traj = jp.simulate(system, p, 1.0, 0.004, solver=jp.ImplicitEuler(), saveat=ts)
+        nearest[collide] = [_nearest(np.asarray(x), tri) for x in traj.x]
+        if collide:
+            assert float(jnp.max(traj.x[-1][:, 2])) < 0.1  # it has fallen and piled up
+    assert min(nearest[True]) > 0.5 * 0.02, nearest[True]
+    assert min(nearest[False]) < 0.002, nearest[False]
+
+
+def test_bad_self_collision_input_is_a_value_error():
+    x, tri = _sheet()
+    nl = jp.self_collision_neighbors(x, tri, 0.05)
+    with pytest.raises(ValueError, match="thickness"):
+        jp.SelfCollision(tri, nl, 0.0, 1.0)
+    with pytest.raises(ValueError, match="thickness"):
+        jp.SelfCollision(tri, nl, -0.01, 1.0)
+    with pytest.raises(ValueError, match="cutoff"):
+        jp.SelfCollision(tri, jp.neighbor_list(x, 0.05), 0.05, 1.0)
+    with pytest.raises(ValueError, match="triangles"):
+        jp.SelfCollision(tri + 100, nl, 0.05, 1.0)
+    with pytest.raises(ValueError, match="hessian_mode"):
+        jp.SelfCollision(tri, nl, 0.05, 1.0, hessian_mode="exact")
+
+
+def test_cloth_mesh_checks_its_thickness_against_the_rest_shape():
+    # A 6 x 6 grid of spacing 0.2 m: its nearest non-adjacent elements at rest are a vertex and
+    # the diagonal edge of a neighbouring cell, 0.2 / sqrt(2) = 0.141 m apart.
+    p, system = jp.scenes.cloth_mesh(6, 6, size=1.0, thickness=0.1, self_collision=50.0)
+    assert isinstance(system.forces[-1], jp.SelfCollision)
+    assert float(system.forces[-1].potential_energy(p.x, p.m, 0.0)) == 0.0
+    with pytest.raises(ValueError, match="thickness.*0.141"):
+        jp.scenes.cloth_mesh(6, 6, size=1.0, thickness=0.15, self_collision=50.0)
+    with pytest.raises(ValueError, match="thickness"):
+        jp.scenes.cloth_mesh(6, 6, size=1.0, thickness=0.0, self_collision=50.0)
+    with pytest.raises(ValueError, match="thickness"):
+        jp.scenes.cloth_mesh(6, 6, size=1.0, self_collision=50.0)
