@@ -77,6 +77,7 @@ nav:
       - Fitting a stiff cloth: experiments/fit-stiff-cloth.md
       - Constrained dynamics: experiments/constrained-dynamics.md
       - Granular pile: experiments/granular-pile.md
+      - Draping a triangle cloth: experiments/drape.md
       - Interactive frame rate: experiments/interactive-fps.md
   - Benchmarks: benchmarks.md
   - API reference:
