@@ -3,7 +3,9 @@
 import numpy as np
 
 from ._constraints import HardConstraint
+from ._forces.cloth import StretchCondition
 from ._forces.constraint import Constraint
+from ._forces.self_collision import mesh_edges
 from ._forces.grid_springs import GridSprings
 from ._forces.springs import Springs
 
@@ -19,7 +21,8 @@ def spring_pairs(system) -> np.ndarray:
 
 def links(system) -> np.ndarray:
     """Particle pairs `(S, 2)` joined in `system`: every spring ([`spring_pairs`][jaxparticles.viz.spring_pairs]),
-    then every two-particle `Constraint` and `HardConstraint` (rods, pins between particles);
+    then every two-particle `Constraint` and `HardConstraint` (rods, pins between particles),
+    then the edges of every triangle mesh (the triangles of its warp `StretchCondition`);
     `(0, 2)` for none."""
     if system is None:
         return np.zeros((0, 2), int)
@@ -27,4 +30,6 @@ def links(system) -> np.ndarray:
     for c in (*system.forces, *system.constraints):
         if isinstance(c, (Constraint, HardConstraint)) and np.shape(c.indices)[-1] == 2:
             pairs.append(np.asarray(c.indices).reshape(-1, 2).astype(int))
+        elif isinstance(c, Constraint) and isinstance(c.fn, StretchCondition) and c.fn.axis == 0:
+            pairs.append(mesh_edges(np.asarray(c.indices)).astype(int))
     return np.concatenate(pairs)

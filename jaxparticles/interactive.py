@@ -5,6 +5,7 @@
     python -m jaxparticles.interactive --scene cloud   # 1000 particles bouncing in a box
     python -m jaxparticles.interactive --scene stiff-cloth   # k = 1e5 N/m, implicit steps of 1/60 s
     python -m jaxparticles.interactive --scene rigid-chain   # hard constraints: 20 rigid links
+    python -m jaxparticles.interactive --scene drape   # a bending triangle cloth on a ball, implicit steps
 
 Press on a particle and drag: a [`jaxparticles.MouseSpring`][] pulls it toward the pointer;
 release to let go. Keys: space pauses, `r` resets, `g` toggles gravity. The frame rate is shown
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import scenes
-from ._colliders.shapes import Box, Plane
+from ._colliders.shapes import Box, Plane, Sphere
 from ._constraints import HardConstraint
 from ._forces.constraint import Distance
 from ._forces.drag import Drag
@@ -39,15 +40,16 @@ from ._solver.projected import ProjectedSolver
 from ._solver.velocity_verlet import VelocityVerlet
 from ._system import System
 
-SCENES = ("rope", "cloth", "cloud", "stiff-cloth", "rigid-chain")
+SCENES = ("rope", "cloth", "cloud", "stiff-cloth", "rigid-chain", "drape")
 # The scenes stepped by another solver than symplectic Euler (see `scene_solver`).
-_SOLVERS = {"stiff-cloth": ImplicitEuler, "rigid-chain": lambda: ProjectedSolver(VelocityVerlet())}
+_SOLVERS = {"stiff-cloth": ImplicitEuler, "drape": ImplicitEuler, "rigid-chain": lambda: ProjectedSolver(VelocityVerlet())}
 
 
 def scene_solver(name: str):
-    """The solver a scene is stepped with: `None` (symplectic Euler) for every scene but two.
+    """The solver a scene is stepped with: `None` (symplectic Euler) for every scene but three.
     "stiff-cloth"'s springs (k = 1e5 N/m on 1 g particles, an explicit limit of about 5e-5 s)
-    are stepped by [`jaxparticles.ImplicitEuler`][] at 1/60 s, 300 times that. "rigid-chain"'s
+    and "drape"'s triangle cloth are stepped by [`jaxparticles.ImplicitEuler`][] at 1/60 s
+    (300 times the stiff cloth's limit). "rigid-chain"'s
     hard constraints by velocity Verlet, projected back onto the links after every step
     ([`jaxparticles.ProjectedSolver`][])."""
     return _SOLVERS[name]() if name in _SOLVERS else None
@@ -55,7 +57,9 @@ def scene_solver(name: str):
 
 def scene(name: str):
     """The interactive scenes: `(particles, system, dt)` for "rope", "cloth", "cloud",
-    "stiff-cloth" or "rigid-chain" (step it with `scene_solver(name)`)."""
+    "stiff-cloth", "rigid-chain" or "drape" (step it with `scene_solver(name)`). "drape": a
+    12 x 12 triangle cloth (`scenes.cloth_mesh`, with bending) lying on a ball, to drag over it;
+    without self-collision, which would take the steps below the window's frame rate."""
     if name == "rope":
         p, system = scenes.rope(n=30, length=1.5, mass=0.3, stiffness=2000.0, damping=0.5, drag=0.02)
         ground = Plane(jnp.array([0.0, -1.6]), jnp.array([0.0, 1.0]), stiffness=2e3, damping=5.0, friction=0.3)
@@ -84,6 +88,13 @@ def scene(name: str):
         links = HardConstraint(Distance(link), jnp.stack([jnp.arange(n - 1), jnp.arange(1, n)], axis=1))
         ground = Plane(jnp.array([0.0, -1.6]), jnp.array([0.0, 1.0]), stiffness=2e3, damping=5.0, friction=0.3)
         return p, System([Gravity(jnp.array([0.0, -9.81])), Drag(0.01)], colliders=[ground], constraints=[links]), 2e-3
+    if name == "drape":
+        p, system = scenes.cloth_mesh(12, 12, size=1.0, mass=0.3, height=0.27, stretch=(500.0, 500.0), shear=50.0,
+                                      bend=2e-3, bend_damping=1e-4)
+        p = Particles(p.x - jnp.array([0.5, 0.5, 0.0], p.x.dtype), p.v, p.m, p.pinned)
+        ball = Sphere(jnp.zeros(3), 0.25, stiffness=1e3, damping=1.0)
+        floor = Plane(jnp.array([0.0, 0.0, -1.0]), jnp.array([0.0, 0.0, 1.0]), stiffness=1e3, damping=2.0)
+        return p, System(system.forces, colliders=[ball, floor]), 1 / 60
     raise ValueError(f"interactive: scene must be one of {SCENES}, got {name!r}")
 
 

@@ -98,14 +98,14 @@ def test_keys_pause_reset_and_toggle_gravity(rope_window):
     assert int(shown.group(2)) == sim.initial.n
 
 
-@pytest.mark.parametrize("name", ["cloth", "cloud", "stiff-cloth", "rigid-chain"])
+@pytest.mark.parametrize("name", ["cloth", "cloud", "stiff-cloth", "rigid-chain", "drape"])
 def test_the_other_scenes_run_and_can_be_dragged(name):
     p, system, dt = interactive.scene(name)
     sim = interactive.InteractiveSimulation(p, system, dt=dt, solver=interactive.scene_solver(name))
     sim.frame()
     i = int(np.argmax(np.asarray(p.x)[:, -1]))  # the top particle (a free one for the cloud)
-    if name in ("cloth", "stiff-cloth", "rigid-chain"):
-        i = p.n - 1  # the bottom corner (the chain's free end)
+    if name in ("cloth", "stiff-cloth", "rigid-chain", "drape"):
+        i = p.n - 1  # the bottom corner (the chain's free end, the draped cloth's far corner)
     start = np.asarray(sim.particles.x[i])[list(sim.axes_shown)]
     assert sim.press(*start) is not None
     # (the chain starts straight, at full reach from its pin: pulled back towards it)
@@ -115,6 +115,10 @@ def test_the_other_scenes_run_and_can_be_dragged(name):
         sim.frame()
     now = np.asarray(sim.particles.x[sim.grabbed])[list(sim.axes_shown)]
     assert np.linalg.norm(now - target) < 0.5 * np.linalg.norm(start - target)
+    if name == "drape":  # drawn as its mesh: 11 x 12 edges each way and 11 x 11 diagonals
+        from jaxparticles import viz
+
+        assert len(viz.links(system)) == 2 * 11 * 12 + 11 * 11
     if name == "rigid-chain":  # dragged, the links kept their length
         x = np.asarray(sim.particles.x)
         np.testing.assert_allclose(np.linalg.norm(np.diff(x, axis=0), axis=1), 0.075, atol=1e-5)
