@@ -78,6 +78,7 @@ nav:
       - Constrained dynamics: experiments/constrained-dynamics.md
       - Granular pile: experiments/granular-pile.md
       - Draping a triangle cloth: experiments/drape.md
+      - Fitting a triangle cloth's material: experiments/fit-cloth-material.md
       - Interactive frame rate: experiments/interactive-fps.md
   - Benchmarks: benchmarks.md
   - API reference:

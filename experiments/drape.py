@@ -24,7 +24,7 @@ import numpy as np
 
 import jaxparticles as jp
 from _plotting import save, subplots
-from jaxparticles._forces.self_collision import point_triangle_distance
+from problems import nearest_non_adjacent
 
 THICKNESS = 0.01  # m
 DT = 1 / 60
@@ -56,16 +56,6 @@ def _scene(name, n):
                                      cell_capacity=len(x))
     forces[-1] = jp.SelfCollision(tri, nl, THICKNESS, 200.0)
     return p, jp.System(forces, colliders=[collider]), tri, collider
-
-
-def nearest_non_adjacent(x, tri):
-    """The smallest distance (m) from any vertex to a triangle it is not part of."""
-    P = np.repeat(np.arange(len(x)), len(tri))
-    T = np.tile(np.arange(len(tri)), len(x))
-    keep = ~np.any(tri[T] == P[:, None], axis=1)
-    P, T = P[keep], T[keep]
-    xs = jnp.asarray(x)
-    return float(jnp.min(jax.jit(jax.vmap(point_triangle_distance))(xs[P], xs[tri[T, 0]], xs[tri[T, 1]], xs[tri[T, 2]])))
 
 
 def _draw(ax, x, tri, collider, title):

@@ -82,3 +82,21 @@ def energy_chain():
     particle kicked upwards. Returns `(particles, system)`."""
     p, system = jp.scenes.rope(n=4, length=0.9, mass=2.0, stiffness=60.0, damping=0.0)
     return jp.Particles(p.x, p.v.at[2].set(jnp.array([0.0, 1.5])), p.m, p.pinned), system
+
+
+def nearest_non_adjacent(x, triangles) -> float:
+    """The smallest distance (m) from any vertex of positions `x` `(N, 3)` to a triangle of
+    `triangles` `(T, 3)` it is not part of, by brute force over every such pair: how close a
+    mesh came to passing through itself."""
+    import jax
+
+    from jaxparticles._forces.self_collision import point_triangle_distance
+
+    tri = np.asarray(triangles)
+    P = np.repeat(np.arange(len(x)), len(tri))
+    T = np.tile(np.arange(len(tri)), len(x))
+    keep = ~np.any(tri[T] == P[:, None], axis=1)
+    P, T = P[keep], T[keep]
+    xs = jnp.asarray(x)
+    distances = jax.jit(jax.vmap(point_triangle_distance))(xs[P], xs[tri[T, 0]], xs[tri[T, 1]], xs[tri[T, 2]])
+    return float(jnp.min(distances))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
+from problems import nearest_non_adjacent
 from jaxparticles._forces.self_collision import mesh_edges, point_triangle_distance, segment_distance
 
 
@@ -142,16 +143,6 @@ def _strip(collide, nx=4, ny=16, size=0.45, thickness=0.02):
     return p, jp.System(forces, colliders=[jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]))]), tri
 
 
-def _nearest(x, tri):
-    """The smallest distance (m) from any vertex to a triangle it is not part of."""
-    P = np.repeat(np.arange(len(x)), len(tri))
-    T = np.tile(np.arange(len(tri)), len(x))
-    keep = ~np.any(tri[T] == P[:, None], axis=1)
-    P, T = P[keep], T[keep]
-    xs = jnp.asarray(x)
-    return float(jnp.min(jax.vmap(point_triangle_distance)(xs[P], xs[tri[T, 0]], xs[tri[T, 1]], xs[tri[T, 2]])))
-
-
 def test_a_strip_piling_on_the_floor_never_passes_through_itself():
     # The strip falls onto the floor and folds onto itself (1 s, backward Euler at 4 ms, float32;
     # its fastest vertex moves under 1 cm a step, half the thickness).
@@ -162,7 +153,7 @@ def test_a_strip_piling_on_the_floor_never_passes_through_itself():
     for collide in (True, False):
         p, system, tri = _strip(collide)
         traj = jp.simulate(system, p, 1.0, 0.004, solver=jp.ImplicitEuler(), saveat=ts)
-        nearest[collide] = [_nearest(np.asarray(x), tri) for x in traj.x]
+        nearest[collide] = [nearest_non_adjacent(np.asarray(x), tri) for x in traj.x]
         if collide:
             assert float(jnp.max(traj.x[-1][:, 2])) < 0.1  # it has fallen and piled up
     assert min(nearest[True]) > 0.5 * 0.02, nearest[True]
