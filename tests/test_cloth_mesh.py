@@ -174,3 +174,30 @@ def test_a_draping_loss_has_the_finite_difference_gradient_in_the_bending_stiffn
     fd = (float(both(k * (1 + 1e-4))[0]) - float(both(k * (1 - 1e-4))[0])) / (2e-4 * float(k))
     assert abs(grad) > 0
     assert grad == pytest.approx(fd, rel=1e-5)
+
+
+def test_backward_euler_is_first_order_with_the_projection_active(x64):
+    # A 5 x 5 cloth started compressed to 95 % in its plane and bumped out of it: its stretch
+    # elements' exact Hessians are indefinite (the projection changes them), yet the linearised
+    # backward-Euler step stays consistent: its error at 0.3 s against an adaptive Tsit5
+    # reference (rtol 1e-10) halves as the step halves (steps with omega h < 1 for its
+    # stiffest mode, where backward Euler's error is in its first-order regime).
+    import diffrax
+
+    p, system = jp.scenes.cloth_mesh(5, 5, size=0.4, stretch=50.0, shear=5.0, bend=1e-3, pinned=[0, 4])
+    x = np.asarray(p.x)
+    centre = x.mean(axis=0)
+    x = centre + 0.95 * (x - centre)
+    x[:, 2] += 0.01 * np.sin(np.pi * x[:, 0] / 0.34) * np.sin(np.pi * x[:, 1] / 0.34)
+    p = jp.Particles(jnp.asarray(x), p.v, p.m, p.pinned)
+    warp = system.forces[1]
+    blocks = jax.vmap(jax.hessian(lambda xs, fn: 0.5 * fn(xs) ** 2), in_axes=(0, 0))(
+        jnp.asarray(x)[warp.indices], warp.fn)
+    assert np.min(np.linalg.eigvalsh(np.asarray(blocks).reshape(-1, 9, 9))) < 0  # the projection is active
+    ts = jnp.array([0.3])
+    reference = jp.simulate(system, p, t1=0.3, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts,
+                            stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12), max_steps=100_000).x[-1]
+    errors = [float(jnp.max(jnp.abs(jp.simulate(system, p, t1=0.3, dt=dt, solver=jp.ImplicitEuler(), saveat=ts).x[-1]
+                                     - reference))) for dt in (1 / 400, 1 / 800, 1 / 1600)]
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    assert all(1.6 < r < 2.6 for r in ratios), (errors, ratios)
