@@ -3,9 +3,8 @@
 import numpy as np
 
 from ._constraints import HardConstraint
-from ._forces.cloth import StretchCondition
+from ._forces.cloth import StretchCondition, mesh_edges
 from ._forces.constraint import Constraint
-from ._forces.self_collision import mesh_edges
 from ._forces.grid_springs import GridSprings
 from ._forces.springs import Springs
 

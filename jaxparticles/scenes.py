@@ -8,7 +8,6 @@ traj = jp.simulate(system, p, t1=2.0, dt=1e-3)
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -224,18 +223,15 @@ def cloth_mesh(
 
 
 def _self_collision(x, tri, thickness, stiffness):
-    """The mesh's `SelfCollision`, after checking that its rest shape `x` keeps every
-    non-adjacent pair farther apart than `thickness`."""
-    thickness = float(np.asarray(thickness))
-    if not np.isfinite(thickness) or thickness <= 0:
-        raise ValueError(f"cloth_mesh.thickness: expected a finite thickness > 0 (m), got {thickness}")
+    """The mesh's `SelfCollision` (which checks the thickness's value), after checking that its
+    rest shape `x` keeps every non-adjacent pair farther apart than `thickness`."""
     collision = SelfCollision(tri, self_collision_neighbors(x, tri, thickness), thickness, stiffness)
-    rows, ok, gap = eqx.filter_jit(collision._gaps)(jnp.asarray(x, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    rows, _, gap = eqx.filter_jit(collision._gaps)(jnp.asarray(x, jnp.result_type(float)))
     gap = np.asarray(gap)
     if np.any(gap > 0):
-        r = int(np.argmax(gap))
-        raise ValueError(f"cloth_mesh.thickness: {thickness:g} m is more than the rest distance "
-                         f"{thickness - gap[r]:g} m between the non-adjacent elements of vertices "
+        r, h = int(np.argmax(gap)), collision.thickness
+        raise ValueError(f"cloth_mesh.thickness: {h:g} m is more than the rest distance "
+                         f"{h - gap[r]:g} m between the non-adjacent elements of vertices "
                          f"{np.asarray(rows[r]).tolist()}: the cloth would push itself apart at rest")
     return collision
 

@@ -141,6 +141,13 @@ def hinges(triangles) -> np.ndarray:
     return np.array(out, dtype=np.int32).reshape(-1, 4)
 
 
+def mesh_edges(triangles) -> np.ndarray:
+    """The unique edges `(E, 2)` of triangles `(T, 3)`, each as `(min, max)` vertex index."""
+    tri = np.asarray(triangles)
+    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    return np.unique(e, axis=0).astype(np.int32)
+
+
 def _safe_atan2(y, x):
     ok = x * x + y * y > jnp.finfo(jnp.result_type(x, y)).tiny
     return jnp.where(ok, jnp.arctan2(jnp.where(ok, y, 0.0), jnp.where(ok, x, 1.0)), 0.0)

@@ -39,6 +39,7 @@ from .._neighbors import NeighborList
 from .._numerics import safe_norm
 from .._validation import as_float
 from .base import AbstractPotential
+from .cloth import mesh_edges
 
 
 def _point_segment(p, a, b):
@@ -95,11 +96,10 @@ def _owned(rows: np.ndarray, n: int, pad: int) -> np.ndarray:
     return table
 
 
-def mesh_edges(triangles) -> np.ndarray:
-    """The unique edges `(E, 2)` of triangles `(T, 3)`, each as `(min, max)` vertex index."""
-    tri = np.asarray(triangles)
-    e = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
-    return np.unique(e, axis=0).astype(np.int32)
+def _longest_edge(x, edges) -> float:
+    """The longest of `edges` `(E, 2)` (m) at concrete positions `x` `(N, d)`."""
+    x = np.asarray(x, dtype=np.float64)
+    return float(np.max(np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)))
 
 
 class SelfCollision(AbstractPotential):
@@ -154,8 +154,7 @@ class SelfCollision(AbstractPotential):
         if hessian_mode not in ("gauss-newton", "projected"):
             raise ValueError(f"SelfCollision.hessian_mode: expected 'gauss-newton' or 'projected', got {hessian_mode!r}")
         edges = mesh_edges(tri)
-        x = np.asarray(neighbors.reference, dtype=np.float64)
-        longest = float(np.max(np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)))
+        longest = _longest_edge(neighbors.reference, edges)
         if neighbors.cutoff < thickness + 2 * longest:
             raise ValueError(f"SelfCollision.neighbors: cutoff {neighbors.cutoff:g} m is less than the thickness plus twice "
                              f"the longest edge, {thickness + 2 * longest:g} m: pairs would be missed")
@@ -177,7 +176,7 @@ class SelfCollision(AbstractPotential):
             raise ValueError(f"SelfCollision: the neighbour list has {n} vertices, the particles {x.shape[0]}")
         return x
 
-    def _rows(self, x):
+    def _rows(self):
         """`(vt, vt_ok, ee, ee_ok)`: the candidate vertex–triangle rows `[p, a, b, c]` and
         edge–edge rows `[a, b, c, d]` `(R, 4)`, and which are real pairs."""
         nl = self.neighbors.check()
@@ -203,7 +202,7 @@ class SelfCollision(AbstractPotential):
     def _gaps(self, x):
         """`(rows (R, 4), ok (R,), gap (R,))`: every candidate row, whether it is a real pair, and
         $\\max(h - d, 0)$ (m) for it."""
-        vt, vt_ok, ee, ee_ok = self._rows(x)
+        vt, vt_ok, ee, ee_ok = self._rows()
         stretched = jnp.max(safe_norm(x[self.edges[:, 0]] - x[self.edges[:, 1]]))
         x = eqx.error_if(x, self.neighbors.cutoff < self.thickness + 2 * stretched,
                          "SelfCollision: an edge stretched beyond what the neighbour list's cutoff covers (cutoff >= "
@@ -252,9 +251,7 @@ def self_collision_neighbors(x, triangles, thickness, *, skin=None, capacity=Non
     Other keywords go to [`jaxparticles.neighbor_list`][]."""
     from .._neighbors import neighbor_list
 
-    x = np.asarray(x, dtype=np.float64)
-    edges = mesh_edges(triangles)
-    longest = float(np.max(np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1)))
+    longest = _longest_edge(x, mesh_edges(triangles))
     skin = float(thickness) if skin is None else skin
     return neighbor_list(jnp.asarray(x, jnp.result_type(float)), float(thickness) + 2.5 * longest, skin=skin,
                          capacity=capacity, **kwargs)
