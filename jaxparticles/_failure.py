@@ -34,7 +34,7 @@ _HINTS = {
     "step (use jaxparticles.ImplicitEuler(), one solve a step, or a smaller dt); in jaxparticles.ImplicitEuler "
     "the particles moved faster than any energy they had allows (energy_rtol=): a stiff energy whose "
     "linearisation does not hold it, e.g. a behaviour function whose Hessian vanishes at rest such as "
-    "1 - cos(theta) (use one quadratic in its angle, e.g. jaxparticles.BendCondition, or a smaller dt). "
+    "1 - cos(theta) (iterate each step to the exact one, jaxparticles.ImplicitEuler(newton=True), use an energy quadratic in its angle, e.g. jaxparticles.BendCondition, or a smaller dt). "
     "For diffrax's implicit "
     "solvers: a smaller dt, a Newton root finder (root_finder=optimistix.Newton(rtol=1e-8, atol=1e-8)), or an "
     "adaptive stepsize_controller so that diverging steps are retried smaller.",

@@ -167,6 +167,23 @@ def test_backward_euler_reports_a_bending_energy_its_linearisation_cannot_hold()
     assert speed[saved].max() < np.sqrt(2 * 9.81 * 0.9)
 
 
+def test_newtons_method_with_a_line_search_drapes_the_stiff_bending_cloth_to_the_end():
+    # The run the linearised step cannot hold (k = 1e4 on `1 - cos θ`, 1/60 s, float32), with
+    # backward Euler's steps iterated to the exact implicit step by Newton's method with a
+    # backtracking line search: it runs to the end, the cloth lies on the ball (as in the 1e3
+    # test above), nothing moves faster than the fall allows, and by the end it has come to rest.
+    p, system = _bending_cloth(16, 1e4)
+    ts = jnp.linspace(0.0, 1.5, 16)[1:]
+    traj = jp.simulate(system, p, t1=1.5, dt=1 / 60, solver=jp.ImplicitEuler(newton=True), saveat=ts, throw=False)
+    assert bool(traj.succeeded), traj.message
+    distance = np.linalg.norm(np.asarray(traj.x), axis=-1)
+    assert np.all(distance.min(axis=1) > 0.25 - 0.01)
+    assert np.all(distance[-5:].min(axis=1) < 0.25 + 0.01)
+    speed = np.max(np.linalg.norm(np.asarray(traj.v), axis=-1), axis=1)
+    assert speed.max() < np.sqrt(2 * 9.81 * 0.9)
+    assert speed[-1] < 0.01
+
+
 def test_a_balls_penalty_blocks_are_each_particles_projected_hessian(x64):
     # Particles inside a ball: the penalty's exact Hessian is block-diagonal and negative
     # across each normal (-k depth / |x - c|); the linearisation is each 3 x 3 block projected

@@ -23,9 +23,11 @@ blocks of the grid (`jaxparticles._preconditioner`). Pinned particles get $\Delt
 exactly: the system is solved on the free particles only (the identity on the pinned ones —
 Baraff–Witkin's filter).
 
-With `newton=True` the nonlinear equations are solved instead, by Newton's method
-(`optimistix.Newton`, exact Jacobian by `jax.linearize`, `lineax.GMRES`), started from the
-linearised step: the exact θ-method.
+With `newton=True` the nonlinear equations are solved instead, by Newton's method with a
+backtracking line search on the residual's norm (`jaxparticles._newton.LineSearchNewton`, exact
+Jacobian by `jax.linearize`, `lineax.GMRES`), started from the linearised step: the exact
+θ-method. The line search matters where the linearised step lands far from the root (an
+energy whose stiffness grows from nothing within the step, such as `1 - cos θ` bending).
 
 Gradients flow through both solves by implicit differentiation (lineax's and optimistix's
 rules; with one linear solve a step and reverse-only forces, `_one_solve`'s rule, the same
@@ -54,6 +56,7 @@ import numpy as np
 import optimistix as optx
 
 from .._cg import ConjugateGradient
+from .._newton import LineSearchNewton
 from .._preconditioner import coarse_correction
 from .._relative import Relative
 from .._vector_field import field_of
@@ -289,7 +292,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # (The implicit adjoint's solves have cotangents or tangents of any size for right-hand
         # sides: `Relative` makes its tolerances relative to them.)
         gmres = lx.GMRES(rtol=rtol, atol=atol, norm=optx.rms_norm)
-        newton = optx.Newton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=gmres)
+        newton = LineSearchNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=gmres)
         sol = optx.root_find(residual, newton, jax.lax.stop_gradient(guess), args=(field, x0, v0, m, mask, h, t),
                              max_steps=self.max_newton_steps, throw=False,
                              adjoint=optx.ImplicitAdjoint(linear_solver=Relative(gmres)))
@@ -442,7 +445,8 @@ class ImplicitEuler(AbstractImplicitSolver):
         out: `True` always, `False` never (Jacobi's alone), `None` (default) from 2048
         particles on, where it pays for its set-up each step, and in the transposed solves of
         a reverse pass (one solve a step) from 1024 on.
-    - `newton`: iterate to the exact implicit step. Default `False`.
+    - `newton`: iterate to the exact implicit step (Newton's method with a backtracking line
+        search, from the linearised step). Default `False`.
     - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$
         and on the Jacobi-scaled residual. Defaults `sqrt(eps)`, and `1e-3 sqrt(eps)` m/s or the
         rounding floor, whichever is larger: 10x the $\Delta v$ error that rounding of the
