@@ -1,7 +1,8 @@
 """Self-collision of triangle meshes (`jp.SelfCollision`): its distances against brute force,
 its candidates against every non-adjacent pair, the rest height of a triangle resting on
 another against its closed form (explicit and implicit steps, and the gradient of that height
-in the stiffness), and a strip piling onto the floor that never passes through itself."""
+in the stiffness), a strip piling onto the floor that never passes through itself, and the
+gradient of a drape held up by self-collision against finite differences."""
 
 import jax
 import jax.numpy as jnp
@@ -158,6 +159,53 @@ def test_a_strip_piling_on_the_floor_never_passes_through_itself():
             assert float(jnp.max(traj.x[-1][:, 2])) < 0.1  # it has fallen and piled up
     assert min(nearest[True]) > 0.5 * 0.02, nearest[True]
     assert min(nearest[False]) < 0.002, nearest[False]
+
+
+def _grid(n, size, z):
+    """An `n x n` grid of side `size` (m), centred on the z axis at height `z`, and its triangles."""
+    h = size / (n - 1)
+    i, j = np.meshgrid(np.arange(n), np.arange(n))
+    x = np.stack([i.ravel() * h - size / 2, j.ravel() * h - size / 2, np.full(n * n, z)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    return x, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def test_a_drape_held_up_by_self_collision_has_the_finite_difference_gradient_in_bending(x64):
+    # A 5 x 5 sheet (20 cm) dropped from 1.5 cm onto a pinned 3 x 3 patch (8 cm) of the same
+    # mesh: only self-collision (1 cm, 100 N/m) holds it up, and its overhang droops against its
+    # bending stiffness. After 0.5 s of backward-Euler steps at 1/60 s the repulsion is acting
+    # (pairs within the thickness) and the sheet rests on the patch; the gradient of its mean
+    # height with respect to the bending stiffness (through the implicit steps' solves and the
+    # self-collision's energy and Hessian) equals central differences.
+    import diffrax
+    import equinox as eqx
+
+    top, top_tri = _grid(5, 0.2, 0.015)
+    patch, patch_tri = _grid(3, 0.08, 0.0)
+    x, tri = np.concatenate([top, patch]), np.concatenate([top_tri, patch_tri + 25])
+    p, cloth = jp.scenes.cloth_mesh(vertices=x, triangles=tri, uv=x[:, :2], mass=0.06, bend=1e-4,
+                                    stretch=(50.0, 50.0), shear=5.0, pinned=np.arange(25, 34))
+    collision = jp.SelfCollision(tri, jp.neighbor_list(p.x, 10.0), 0.01, 100.0)
+    system = jp.System(list(cloth.forces) + [collision])
+    solver = jp.ImplicitEuler(rtol=1e-12, atol=1e-12, max_cg_steps=2000)
+
+    def loss(k):  # the mean height, with the end's repulsion energy and lowest height as aux
+        end = jp.simulate(eqx.tree_at(lambda s: s.forces[4].stiffness, system, k), p, t1=0.5, dt=1 / 60,
+                          solver=solver, adjoint=diffrax.ForwardMode()).x[-1]
+        return jnp.mean(end[:25, 2]), (collision.potential_energy(end, p.m, 0.0), jnp.min(end[:25, 2]))
+
+    # One program for the value, its derivative (forward mode: one parameter; reverse mode through
+    # self-collision is the resting-triangle test's) and the differences' values.
+    both = jax.jit(lambda k: jax.jvp(loss, (k,), (jnp.ones_like(k),), has_aux=True))
+    k = jnp.asarray(1e-4)
+    _, grad, (energy, lowest) = both(k)
+    assert float(energy) > 0  # self-collision is acting
+    assert float(lowest) > -0.1  # held up: falling freely it would be 1.2 m down
+    fd = (float(both(k * (1 + 1e-5))[0]) - float(both(k * (1 - 1e-5))[0])) / (2e-5 * float(k))
+    grad = float(grad)
+    assert abs(grad) > 1.0  # m per J: the bending stiffness matters to the drape
+    assert grad == pytest.approx(fd, rel=1e-6)
 
 
 def test_bad_self_collision_input_is_a_value_error():
