@@ -15,15 +15,21 @@ reaches), the same counts printed.
 Prints a table and saves a figure of the normalised errors (estimate - truth) / stderr against
 the unit normal.
 
+With `--hosts ADDRESS --num-processes N --process-id I` the draws are split across N
+processes (hosts) joined by `jp.initialize_hosts`: each fits every N-th draw, the results are
+gathered, and every process prints the same table as one process would (process 0 saves
+the figure). Start the same command on each host, its own `--process-id` on each, `ADDRESS` the
+`host:port` of process 0.
+
     python experiments/calibration.py                 # the chain, 200 draws
     python experiments/calibration.py --cloth 20      # and the cloth, 20 draws
+    python experiments/calibration.py --hosts 10.0.0.1:4567 --num-processes 2 --process-id 0
 """
 
 import argparse
 import pathlib
 import sys
 import time
-from statistics import NormalDist
 
 import diffrax
 import equinox as eqx
@@ -48,20 +54,43 @@ CHAIN_WHERE = lambda m: (m[0].forces[1].stiffness, m[0].forces[1].damping, m[0].
 CHAIN_NAMES = ("stiffness", "damping", "drag")
 
 
+def fit_draw(residual_fn, where, start_model, y, truth):
+    """`(estimate (P,), stderr (P,), inside (levels, P))` of one draw's fit."""
+    fit = jp.fit_least_squares(residual_fn, (start_model, y), where)
+    unc = jp.uncertainty(residual_fn, fit.model, where, sigma2=1.0)
+    inside = []
+    for level in LEVELS:
+        lo, hi = unc.interval(level)
+        inside.append([float(a) <= v <= float(c) for a, v, c in zip(lo, truth, hi)])
+    return (np.asarray(unc.estimate, float), np.concatenate([np.ravel(a) for a in unc.stderr]).astype(float),
+            np.asarray(inside, float))
+
+
+def fit_all(residual_fn, where, start_model, draws_y, truth):
+    """Every draw's `fit_draw`, stacked: this process fits every `jax.process_count()`-th draw
+    from its `jax.process_index()`, and with several processes the results are gathered, so
+    each process returns all of them."""
+    b, count, index = len(draws_y), jax.process_count(), jax.process_index()
+    mine = {k: fit_draw(residual_fn, where, start_model, draws_y[k], truth) for k in range(index, b, count)}
+    if count == 1:
+        return [np.stack([mine[k][j] for k in range(b)]) for j in range(3)]
+    from jax.experimental import multihost_utils
+
+    p = len(truth)
+    full = [np.full((b, p), np.nan), np.full((b, p), np.nan), np.full((b, len(LEVELS), p), np.nan)]
+    for k, values in mine.items():
+        for j in range(3):
+            full[j][k] = values[j]
+    gathered = [np.asarray(multihost_utils.process_allgather(a)) for a in full]  # (processes, b, ...)
+    return [g[np.arange(b) % count, np.arange(b)] for g in gathered]
+
+
 def run(residual_fn, where, start_model, draws_y, names, truth, label):
     """Fit each draw (data in the model's second slot), and count the coverage."""
-    estimates, errors, inside = [], [], {level: [] for level in LEVELS}
     t = time.perf_counter()
-    for y in draws_y:
-        fit = jp.fit_least_squares(residual_fn, (start_model, y), where)
-        unc = jp.uncertainty(residual_fn, fit.model, where, sigma2=1.0)
-        estimates.append(unc.estimate)
-        errors.append(np.concatenate([np.ravel(a) for a in unc.stderr]))
-        for level in LEVELS:
-            lo, hi = unc.interval(level)
-            inside[level].append([float(l) <= v <= float(h) for l, v, h in zip(lo, truth, hi)])
+    estimates, errors, hits = fit_all(residual_fn, where, start_model, draws_y, truth)
+    inside = {level: [row[i] > 0.5 for row in hits] for i, level in enumerate(LEVELS)}
     elapsed = time.perf_counter() - t
-    estimates, errors = np.array(estimates), np.array(errors)
     b = len(draws_y)
     print(f"\n{label}: {b} noise draws, fitted in {elapsed:.1f} s")
     print(f"{'parameter':<12}{'true':>9}{'mean fit':>11}" + "".join(f"{f'{lv:.0%} coverage':>22}" for lv in LEVELS)
@@ -85,7 +114,12 @@ def main(argv=None):
     ap.add_argument("--cloth", type=int, default=0, help="noise draws of the main job's cloth (0: none)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).parent / "out")
+    ap.add_argument("--hosts", help="host:port of process 0, to split the draws across processes")
+    ap.add_argument("--num-processes", type=int, default=1)
+    ap.add_argument("--process-id", type=int, default=0)
     args = ap.parse_args(argv)
+    if args.hosts:
+        jp.initialize_hosts(args.hosts, args.num_processes, args.process_id)
     wall = time.perf_counter()
 
     p, true = chain()
@@ -132,7 +166,8 @@ def main(argv=None):
         cest, cerr, _ = run(cloth_residual, cwhere, csys, cdraws, names, ctruth, "cloth (the main job's)")
         results.append(("cloth", cest, cerr, ctruth, names))
 
-    plot(args, results)
+    if jax.process_index() == 0:
+        plot(args, results)
     print(f"\nwall time {time.perf_counter() - wall:.1f} s")
     ok = all(abs(c - lv) <= 3 * np.sqrt(lv * (1 - lv) / args.draws) for cov, _, _ in rows for c, lv in zip(cov, LEVELS))
     ok &= all(abs(ratio - 1) <= 0.1 for _, ratio, _ in rows)

@@ -17,6 +17,7 @@ from ._colliders.base import (
 )
 from ._colliders.shapes import Box as Box, Plane as Plane, SDF as SDF, Sphere as Sphere
 from ._batch import sharded_map as sharded_map
+from ._hosts import initialize_hosts as initialize_hosts
 from ._config import show_config as show_config
 from ._contact_model import (
     AbstractContactModel as AbstractContactModel,
