@@ -126,7 +126,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", type=int, default=64)
     ap.add_argument("--window", type=int, default=200, help="explicit rows: steps timed (then scaled to 1 s)")
-    ap.add_argument("--rounds", type=int, default=1, help="timed calls of each row (the best is kept)")
+    ap.add_argument("--rounds", type=int, default=2, help="timed calls of each row (the best is kept)")
     args = ap.parse_args(argv)
     side = args.side
     print(f"jax {jax.__version__} on {jax.default_backend()} ({cpu_model()}); float32; {side}x{side} cloth, "
