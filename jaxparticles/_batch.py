@@ -42,13 +42,11 @@ def sharded_map(fn: Callable, *batched, devices=None):
         batched = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), batched)
     mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
     spec = PartitionSpec("batch")
-    if _spans_processes(devices):
-        return _across_processes(fn, batched, mesh, spec, b)
     if hasattr(jax, "shard_map"):
         # check_vma=False: with the varying-axis checks on (jax 0.10), a diffrax solve inside
         # shard_map returned wrong numbers (0.7 m off on a rope); without them it matches vmap.
-        mapped = jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-        out = jax.jit(mapped)(*batched)
+        mapped = jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+        out = _across_processes(mapped, batched, mesh, spec) if _spans_processes(devices) else mapped(*batched)
     else:  # older jax: let GSPMD partition the vmapped computation along the sharded batch
         sharding = jax.sharding.NamedSharding(mesh, spec)
         out = jax.jit(jax.vmap(fn), out_shardings=sharding)(*jax.device_put(batched, sharding))
@@ -59,11 +57,11 @@ def _spans_processes(devices) -> bool:
     return len({d.process_index for d in devices}) > 1
 
 
-def _across_processes(fn, batched, mesh, spec, b):
-    """`sharded_map` over devices of several processes (hosts). Every process holds the whole
-    batch (each runs the same script); each builds the global batch from it, runs its own
-    devices' slices, and gathers every slice back, so that each process returns the whole
-    result, as on one host."""
+def _across_processes(mapped, batched, mesh, spec):
+    """`mapped` (the jitted `shard_map`) over devices of several processes (hosts). Every
+    process holds the whole batch (each runs the same script); each builds the global batch from
+    it, runs its own devices' slices, and gathers every slice back, so that each process gets
+    the whole result, as on one host."""
     from jax.experimental import multihost_utils
 
     sharding = jax.sharding.NamedSharding(mesh, spec)
@@ -72,8 +70,5 @@ def _across_processes(fn, batched, mesh, spec, b):
         a = np.asarray(a)
         return jax.make_array_from_callback(a.shape, sharding, lambda index: a[index])
 
-    inputs = jax.tree_util.tree_map(global_array, batched)
-    mapped = jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    out = jax.jit(mapped)(*inputs)
-    out = multihost_utils.process_allgather(out, tiled=True)
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a[:b]), out)
+    out = mapped(*jax.tree_util.tree_map(global_array, batched))
+    return jax.tree_util.tree_map(jnp.asarray, multihost_utils.process_allgather(out, tiled=True))

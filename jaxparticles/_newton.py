@@ -63,8 +63,7 @@ class LineSearchNewton(optx.AbstractRootFinder):
         del options
         f, lin_fn, aux = jax.linearize(lambda z: fn(z, args), y, has_aux=True)
         jac = lx.FunctionLinearOperator(lin_fn, jax.eval_shape(lambda: y), tags=tags)
-        sol = lx.linear_solve(jac, f, self.linear_solver, throw=False)
-        d = sol.value
+        d = lx.linear_solve(jac, f, self.linear_solver, throw=False).value
         merit = _squared(f)
 
         def trial(alpha):
@@ -85,15 +84,13 @@ class LineSearchNewton(optx.AbstractRootFinder):
         alpha, f_new, _ = jax.lax.while_loop(more, halve, (one, trial(one), jnp.zeros((), jnp.int32)))
         # (An inexact Newton direction, a linear solve that stopped short, is still judged by
         # the line search; only a residual that is no longer finite ends the solve here.)
-        del sol
         result = optx.RESULTS.where(jnp.isfinite(_squared(f_new)), optx.RESULTS.successful,
                                     optx.RESULTS.nonlinear_divergence)
         size = self.norm(d / (self.atol + self.rtol * jnp.abs(y)))
         return y - alpha * d, _State(size=size, result=result), aux
 
     def terminate(self, fn, y, args, options, state, tags):
-        del fn, args, options, tags
-        del y
+        del fn, y, args, options, tags
         converged = state.size < 1
         failed = state.result != optx.RESULTS.successful
         return converged | failed, state.result
