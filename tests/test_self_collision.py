@@ -162,13 +162,10 @@ def test_a_strip_piling_on_the_floor_never_passes_through_itself():
 
 
 def _grid(n, size, z):
-    """An `n x n` grid of side `size` (m), centred on the z axis at height `z`, and its triangles."""
-    h = size / (n - 1)
-    i, j = np.meshgrid(np.arange(n), np.arange(n))
-    x = np.stack([i.ravel() * h - size / 2, j.ravel() * h - size / 2, np.full(n * n, z)], 1)
-    idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
-    return x, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    """An `n x n` grid (`cloth_mesh`'s) of side `size` (m), centred on the z axis at height `z`,
+    and its triangles."""
+    p, system = jp.scenes.cloth_mesh(n, n, size=size, height=z)
+    return np.asarray(p.x, float) - np.array([size / 2, size / 2, 0.0]), np.asarray(system.forces[1].indices)
 
 
 def test_a_drape_held_up_by_self_collision_has_the_finite_difference_gradient_in_bending(x64):
