@@ -26,3 +26,44 @@ def x64():
     """Run a test in float64 (for tests that measure precision: orders, references, gradients)."""
     with jax.enable_x64(True):
         yield
+
+
+# --- Where the suite's time goes (opt-in): JAXPARTICLES_TEST_TIMES=DIR writes, per xdist worker,
+# one JSON line per test with its wall time split into tracing, lowering and XLA compilation.
+_TIMES_DIR = os.environ.get("JAXPARTICLES_TEST_TIMES")
+if _TIMES_DIR:
+    import json
+    import time
+
+    _events = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "compiles": 0, "cache_hits": 0}
+    _names = {
+        "/jax/core/compile/jaxpr_trace_duration": "trace",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+        "/jax/core/compile/backend_compile_duration": "compile",
+    }
+
+    def _on_duration(event, duration, **kwargs):
+        key = _names.get(event)
+        if key is not None:
+            _events[key] += duration
+            if key == "compile":
+                _events["compiles"] += 1
+
+    def _on_event(event, **kwargs):
+        if event == "/jax/compilation_cache/cache_hits":
+            _events["cache_hits"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+    jax.monitoring.register_event_listener(_on_event)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        before = dict(_events)
+        start = time.perf_counter()
+        yield
+        row = {k: _events[k] - before[k] for k in _events}
+        row.update(test=item.nodeid, wall=time.perf_counter() - start)
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        pathlib.Path(_TIMES_DIR).mkdir(parents=True, exist_ok=True)
+        with open(pathlib.Path(_TIMES_DIR) / f"{worker}.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")

@@ -147,8 +147,9 @@ def test_the_implicit_midpoint_rule_keeps_an_undamped_cloths_energy_to_second_or
         return 0.5 * jnp.sum(p.m[:, None] * v**2) + sum(f.potential_energy(x, p.m, 0.0) for f in system.forces)
 
     e0, errors = float(energy(p.x, p.v)), []
-    for dt in (1 / 100, 1 / 200, 1 / 400):
-        traj = jp.simulate(system, p, t1=0.5, dt=dt, solver=jp.ImplicitMidpoint(), saveat=jnp.linspace(0.05, 0.5, 10))
+    for dt in (1 / 100, 1 / 200, 1 / 400):  # (an array step and one budget: one program for the three)
+        traj = jp.simulate(system, p, t1=0.5, dt=jnp.asarray(dt), solver=jp.ImplicitMidpoint(),
+                           saveat=jnp.linspace(0.05, 0.5, 10), max_steps=201)
         errors.append(max(abs(float(energy(x, v)) - e0) for x, v in zip(traj.x, traj.v)))
         kinetic = max(float(0.5 * jnp.sum(p.m[:, None] * v**2)) for v in traj.v)
     assert errors[0] / errors[1] > 3 and errors[1] / errors[2] > 3
@@ -197,7 +198,8 @@ def test_backward_euler_is_first_order_with_the_projection_active(x64):
     ts = jnp.array([0.3])
     reference = jp.simulate(system, p, t1=0.3, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts,
                             stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12), max_steps=100_000).x[-1]
-    errors = [float(jnp.max(jnp.abs(jp.simulate(system, p, t1=0.3, dt=dt, solver=jp.ImplicitEuler(), saveat=ts).x[-1]
-                                     - reference))) for dt in (1 / 400, 1 / 800, 1 / 1600)]
+    # (An array step and one budget: one program for the three steps.)
+    errors = [float(jnp.max(jnp.abs(jp.simulate(system, p, t1=0.3, dt=jnp.asarray(dt), solver=jp.ImplicitEuler(), saveat=ts,
+                                                max_steps=481).x[-1] - reference))) for dt in (1 / 400, 1 / 800, 1 / 1600)]
     ratios = [errors[0] / errors[1], errors[1] / errors[2]]
     assert all(1.6 < r < 2.6 for r in ratios), (errors, ratios)

@@ -20,9 +20,10 @@ def bend(xs):
     return 1.0 - jnp.dot(a, b) / jnp.sqrt((jnp.sum(a * a) + 1e-12) * (jnp.sum(b * b) + 1e-12))
 
 
+# (The helpers compile one program each, not one per operation eagerly.)
 def _dense(fn, x):
     n = x.size
-    return np.asarray(jax.hessian(lambda y: fn(y.reshape(x.shape)))(x.ravel())).reshape(n, n)
+    return np.asarray(jax.jit(jax.hessian(lambda y: fn(y.reshape(x.shape))))(x.ravel())).reshape(n, n)
 
 
 def _linearisation(force, x, v):
@@ -31,7 +32,8 @@ def _linearisation(force, x, v):
 
 def _matrix(mv, x):
     n = x.size
-    return np.stack([np.asarray(mv(jnp.eye(n, dtype=x.dtype)[k].reshape(x.shape))).ravel() for k in range(n)], axis=1)
+    columns = jax.jit(jax.vmap(lambda e: mv(e.reshape(x.shape)).ravel()))(jnp.eye(n, dtype=x.dtype))
+    return np.asarray(columns).T
 
 
 def _triples(n):

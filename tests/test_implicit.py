@@ -446,12 +446,12 @@ def test_reverse_only_two_level_solves_give_the_jacobi_gradient(x64, monkeypatch
         return jnp.sum(jp.simulate(system, p, t1=0.25, dt=1 / 60, solver=solver).x[-1, :, 2])
 
     k = jnp.asarray(1e4)
-    grad = jax.grad(loss)
-    assert "cholesky" in str(jax.make_jaxpr(grad, static_argnums=1)(k, None))
+    # (Each program traced once: its jaxpr is inspected, then the same trace is compiled and run.)
+    reverse_only, jacobi = (jax.jit(jax.grad(loss), static_argnums=1).trace(k, two_level) for two_level in (None, False))
+    assert "cholesky" in str(reverse_only.jaxpr)
     assert "cholesky" not in str(jax.make_jaxpr(loss, static_argnums=1)(k, None))
-    assert "cholesky" not in str(jax.make_jaxpr(grad, static_argnums=1)(k, False))
-    np.testing.assert_allclose(jax.jit(grad, static_argnums=1)(k, None), jax.jit(grad, static_argnums=1)(k, False),
-                               rtol=1e-9)
+    assert "cholesky" not in str(jacobi.jaxpr)
+    np.testing.assert_allclose(reverse_only.lower().compile()(k), jacobi.lower().compile()(k), rtol=1e-9)
 
 
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):

@@ -65,8 +65,9 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     h, k = 0.05, 7.0
     nl = jp.self_collision_neighbors(x, tri, h)
     collision = jp.SelfCollision(tri, nl, h, k)
-    got = float(collision.potential_energy(jnp.asarray(x), None, 0.0))
+    got = float(jax.jit(lambda y: collision.potential_energy(y, None, 0.0))(jnp.asarray(x)))
     edges = mesh_edges(tri)
+    distance = jax.jit(segment_distance)  # (one program for the loop below, not one per operation)
     expected, pairs = 0.0, 0
     for p in range(len(x)):
         for t in tri:
@@ -77,7 +78,7 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     for i, e in enumerate(edges):
         for f in edges[i + 1:]:
             if not set(e) & set(f):
-                d = float(segment_distance(*(jnp.asarray(x[q]) for q in (*e, *f))))
+                d = float(distance(*(jnp.asarray(x[q]) for q in (*e, *f))))
                 expected += 0.5 * k * max(h - d, 0.0) ** 2
                 pairs += d < h
     assert pairs > 50
@@ -89,8 +90,11 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     assert float(rest.potential_energy(jnp.asarray(flat), None, 0.0)) == 0.0
 
 
+_point_triangle_distance = jax.jit(point_triangle_distance)
+
+
 def _point_triangle(x, p, t):
-    return float(point_triangle_distance(*(jnp.asarray(x[q]) for q in (p, *t))))
+    return float(_point_triangle_distance(*(jnp.asarray(x[q]) for q in (p, *t))))
 
 
 def _resting_triangles(k, m):
