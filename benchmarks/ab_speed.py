@@ -15,6 +15,11 @@ checkout is faster).
 
     python benchmarks/ab_speed.py HEAD~1                      # 16k cloth, pair path
     python benchmarks/ab_speed.py HEAD~1 --side 512 --layout grid --rounds 5
+    python benchmarks/ab_speed.py HEAD~1 --stiff --rounds 3   # the implicit steps' workload
+
+With `--stiff` the workload is the stiff-cloth benchmark's (`benchmarks/stiff_cloth.py`): a 64 x
+64 grid cloth at 1e5 N/m hung from two corners, 1 s of `jp.ImplicitEuler` at 1/60 s, and the
+gradient of a loss of its final positions with respect to (stiffness, damping).
 """
 
 import argparse
@@ -28,6 +33,7 @@ import tarfile
 import tempfile
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -66,21 +72,44 @@ def calls_for(mod, side, layout):
     return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}
 
 
+def stiff_calls_for(mod, side):
+    """Zero-argument forward and gradient calls of the stiff-cloth benchmark's ImplicitEuler row
+    (1 s at 1/60 s, k = 1e5 N/m), built with package `mod`."""
+    from stiff_cloth import DAMPING, MASS, T1
+
+    p, system = mod.scenes.cloth(side, side, mass=MASS, stiffness=1e5, damping=DAMPING, bend=True, layout="grid")
+    families = len(system.forces[1].offsets)
+
+    def final(th):
+        s = eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system,
+                        ((th[0],) * families, (th[1],) * families))
+        return mod.simulate(s, p, t1=T1, dt=1 / 60, solver=mod.ImplicitEuler()).x[-1]
+
+    stiff_loss = lambda th: jnp.mean((final(th) - p.x) ** 2)
+    fwd, grad = jax.jit(stiff_loss), jax.jit(jax.grad(stiff_loss))
+    th = jnp.array([1e5, DAMPING])
+    return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("rev", help="git revision to compare against (e.g. HEAD~1, a commit hash)")
     ap.add_argument("--side", type=int, default=128, help="cloth side: side^2 particles (default 128: 16k)")
     ap.add_argument("--layout", choices=["pairs", "grid"], default="pairs")
     ap.add_argument("--rounds", type=int, default=7, help="round-robin rounds; each time is the best of them")
+    ap.add_argument("--stiff", action="store_true", help="the stiff cloth's implicit steps (side 64 unless --side)")
     args = ap.parse_args(argv)
+    side = (64 if "--side" not in (argv or sys.argv) else args.side) if args.stiff else args.side
     with tempfile.TemporaryDirectory() as root:
         old = old_package(args.rev, root)
         calls = {}
         for name, mod in (("old", old), ("new", jp)):
-            for kind, call in calls_for(mod, args.side, args.layout).items():
+            made = stiff_calls_for(mod, side) if args.stiff else calls_for(mod, side, args.layout)
+            for kind, call in made.items():
                 calls[f"{name} {kind}"] = call
         t = interleaved_best_times(calls, args.rounds)
-    print(f"{args.side * args.side} particles, {args.layout}, {STEPS} steps per call, best of {args.rounds} rounds")
+    workload = "stiff cloth, ImplicitEuler, 60 steps" if args.stiff else f"{args.layout}, {STEPS} steps"
+    print(f"{side * side} particles, {workload} per call, best of {args.rounds} rounds")
     for kind in ("forward", "gradient"):
         print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
     print(f"gradient/forward: old {t['old gradient'] / t['old forward']:.2f}x, new {t['new gradient'] / t['new forward']:.2f}x")

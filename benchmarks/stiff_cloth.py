@@ -26,6 +26,7 @@ and about 5 10^12 operations per factorisation.
     python benchmarks/stiff_cloth.py                      # k = 1e3 1e4 1e5 1e6, side 64
     python benchmarks/stiff_cloth.py --side 32 --ks 1e5   # a smaller, quicker run
     python benchmarks/stiff_cloth.py --side 8             # with diffrax.Kvaerno5 rows
+    python benchmarks/stiff_cloth.py --ks 1e5 --implicit-only   # the implicit rows alone
 """
 
 import argparse
@@ -117,6 +118,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", type=int, default=64)
     ap.add_argument("--ks", type=float, nargs="+", default=[1e3, 1e4, 1e5, 1e6])
+    ap.add_argument("--implicit-only", action="store_true",
+                    help="only the implicit rows (no explicit rows, no search for the stable step)")
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.default_backend()}; float32; {args.side}x{args.side} cloth, "
           f"{MASS} kg, damping {DAMPING} N s/m; times per second of motion")
@@ -124,18 +127,22 @@ def main(argv=None):
           f"{'grad/fwd':>9} {'grad MiB':>9}  vs best explicit")
     for k in args.ks:
         p, system = cloth(args.side, k)
-        dt_max = largest_stable_step(p, system, k, args.side)
-        dt_se = 0.9 * dt_max
-        rows = [
-            ("jp.SymplecticEuler (0.9 x stable)", jp.SymplecticEuler(), dt_se, min(T1, 2000 * dt_se), None),
-            ("diffrax.Tsit5, PID 1e-3/1e-6", diffrax.Tsit5(), dt_se, min(T1, 0.02, 300 * dt_se),
-             diffrax.PIDController(rtol=1e-3, atol=1e-6)),
+        rows = []
+        if not args.implicit_only:
+            dt_max = largest_stable_step(p, system, k, args.side)
+            dt_se = 0.9 * dt_max
+            rows = [
+                ("jp.SymplecticEuler (0.9 x stable)", jp.SymplecticEuler(), dt_se, min(T1, 2000 * dt_se), None),
+                ("diffrax.Tsit5, PID 1e-3/1e-6", diffrax.Tsit5(), dt_se, min(T1, 0.02, 300 * dt_se),
+                 diffrax.PIDController(rtol=1e-3, atol=1e-6)),
+            ]
+        rows += [
             ("jp.ImplicitEuler", jp.ImplicitEuler(), 1 / 60, T1, None),
             ("jp.ImplicitEuler", jp.ImplicitEuler(), 1 / 240, T1, None),
             ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 1 / 60, T1, None),
             ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(), 1 / 240, T1, None),
         ]
-        if args.side <= KVAERNO_MAX_SIDE:
+        if args.side <= KVAERNO_MAX_SIDE and not args.implicit_only:
             rows.append(("diffrax.Kvaerno5 (float64), PID", diffrax.Kvaerno5(), 1 / 240, min(T1, 0.1),
                          diffrax.PIDController(rtol=1e-3, atol=1e-6)))
         results, best_explicit = [], np.inf
@@ -151,11 +158,13 @@ def main(argv=None):
                 best_explicit = min(best_explicit, fwd)
             print(f"  ({name} at dt={dt:.3g}: measured in {time.perf_counter() - t:.0f} s)", file=sys.stderr)
         for name, dt, fwd, g, mib, ok, grad_ok in results:
-            speedup = f"{best_explicit / fwd:8.1f}x faster" if ("Implicit" in name or "Kvaerno" in name) and ok else ""
+            implicit = "Implicit" in name or "Kvaerno" in name
+            speedup = f"{best_explicit / fwd:8.1f}x faster" if implicit and ok and np.isfinite(best_explicit) else ""
             status = "" if ok else "   FAILED (non-finite or unconverged)"
             status += "" if grad_ok else "   gradient FAILED (non-finite, or a reverse-pass solve did not converge)"
             print(f"{k:8.0e}  {name:<34} {dt:9.2e} {fwd:12.3f} {g:13.3f} {g / fwd:9.2f} {mib:9.1f}  {speedup}{status}")
-        print(f"{'':8}  (symplectic Euler's largest stable step: {dt_max:.3e} s)")
+        if not args.implicit_only:
+            print(f"{'':8}  (symplectic Euler's largest stable step: {dt_max:.3e} s)")
 
 
 if __name__ == "__main__":

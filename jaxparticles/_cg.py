@@ -14,6 +14,10 @@ conditional in a loop's body costs about as much as the vector work of the itera
 it. Here the iterations between two recomputations run in an inner loop of their own, and only
 the recomputation is conditional (once per `stabilise_every` steps).
 
+The iterations start from zero, or from the `y0` option (a guess of the solution, as lineax's
+`CG` takes it) where its residual is smaller than zero's: a guess near the solution starts with
+a small residual, and needs fewer iterations to the same tolerances.
+
 The stopping test is lineax's, on the system scaled to a right-hand side whose largest entry
 is 1 ($A y = b / \max|b|$, the solution scaled back): the residual within `atol + rtol |b|`
 and the last update within `atol + rtol |y|`, both in `norm`, elementwise. So `atol` is
@@ -182,10 +186,21 @@ class ConjugateGradient(lx.AbstractLinearSolver):
             s = cheap_steps(s)
             return jax.lax.cond(running(s), lambda s: iterate(s, True), lambda s: s, s)
 
-        y0 = jax.tree.map(jnp.zeros_like, vector)
-        z0 = preconditioner.mv(vector)
+        # The iterations start from the `y0` option (a guess, scaled like the system) where its
+        # residual is smaller than zero's (the right-hand side), else from zero.
+        zeros = jax.tree.map(jnp.zeros_like, vector)
+        guess = options.get("y0")
+        if guess is None:
+            y0, r0 = zeros, vector
+        else:
+            y_guess = jax.tree.map(lambda g: g / scale, guess)
+            r_guess = _axpy(-1.0, operator.mv(y_guess), vector)
+            better = norm(r_guess) < norm(vector)
+            pick = lambda a, b: jax.tree.map(lambda a, b: jnp.where(better, a, b), a, b)
+            y0, r0 = pick(y_guess, zeros), pick(r_guess, vector)
+        z0 = preconditioner.mv(r0)
         inf = jax.tree.map(lambda a: jnp.full_like(a, jnp.inf), vector)
-        s = (inf, y0, vector, z0, _dot(z0, vector), jnp.asarray(0), jnp.asarray(False))
+        s = (inf, y0, r0, z0, _dot(z0, r0), jnp.asarray(0), jnp.asarray(False))
         s = jax.lax.while_loop(running, segment, s)
         y, steps, broke = s[1], s[5], s[6]
         # The loop stops converged, out of steps, broken down, or with r·Pr = 0: at a zero

@@ -187,3 +187,27 @@ def test_a_solve_at_the_rounding_floor_succeeds_with_the_backward_error_of_its_p
     spread = abs(b64 @ y - y @ A64 @ y)
     assert 0 < spread < 1e-3 * abs(y @ A64 @ y)
     assert abs(float(jax.jit(jax.grad(value))(jnp.float32(1.0))) + y @ A64 @ y) < 2 * spread
+
+
+def test_a_guess_near_the_solution_takes_fewer_steps_to_the_same_solution(x64):
+    # The `y0` option: from a guess that solves a right-hand side 1e-3 away (as the reverse
+    # pass's warm starts do: the next step's λ) the iterations stop at the same tolerance in
+    # fewer steps, at the same solution; from the exact solution, in one (the
+    # stopping test also asks for a last update within the tolerance); a guess
+    # worse than zero (a residual larger than the right-hand side) is ignored: the steps from
+    # zero, to the same solution.
+    A, b = map(jnp.asarray, _spd(60, 2, condition=1e3))
+    operator = lx.MatrixLinearOperator(A, PSD)
+    solver = ConjugateGradient(rtol=1e-10, atol=1e-10, norm=optx.rms_norm, max_steps=1000)
+    solve = jax.jit(lambda guess: lx.linear_solve(operator, b, solver,
+                                                  options={"preconditioner": _jacobi(A), "y0": guess}))
+    cold = lx.linear_solve(operator, b, solver, options={"preconditioner": _jacobi(A)})
+    exact = np.linalg.solve(A, b)
+    near = np.linalg.solve(A, b + 1e-3 * np.abs(b).max() * np.random.default_rng(0).normal(size=b.shape))
+    warm, at_solution, worse = solve(jnp.asarray(near)), solve(jnp.asarray(exact)), solve(jnp.asarray(-50 * exact))
+    for sol in (cold, warm, at_solution, worse):
+        assert sol.result == lx.RESULTS.successful
+        np.testing.assert_allclose(sol.value, exact, rtol=1e-7, atol=1e-7 * np.abs(exact).max())
+    steps = {name: int(sol.stats["num_steps"]) for name, sol in
+             (("cold", cold), ("warm", warm), ("exact", at_solution), ("worse", worse))}
+    assert steps["exact"] == 1 and 1 < steps["warm"] < steps["cold"] == steps["worse"], steps

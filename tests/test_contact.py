@@ -1,6 +1,5 @@
 """Particle–particle contact: the neighbour list against brute force, soft spheres' physics."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np

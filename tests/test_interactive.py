@@ -6,12 +6,10 @@ matplotlib.use("Agg")
 
 import re  # noqa: E402
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from matplotlib.backend_bases import KeyEvent, MouseEvent  # noqa: E402
 
-import jaxparticles as jp  # noqa: E402
 from jaxparticles import interactive  # noqa: E402
 
 

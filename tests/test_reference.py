@@ -1,7 +1,6 @@
 """A random spring network with gravity, drag and a pinned particle against scipy's solve_ivp."""
 
 import diffrax
-import jax.numpy as jnp
 import numpy as np
 from scipy.integrate import solve_ivp
 

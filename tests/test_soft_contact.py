@@ -1,6 +1,5 @@
 """Soft contact: rest depth, restitution, Coulomb and linear friction, gradients, every shape."""
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -122,16 +122,23 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # the energies, not from the forces) and solves with it.
         return self.newton
 
+    def _one_solve_applies(self, field) -> bool:
+        """Whether each step is `_one_solve`'s: one linearised solve, with reverse-only forces."""
+        iterations = self.default_iterations if self.iterations is None else self.iterations
+        return field.reverse_mode and iterations == 1 and not self.newton
+
     def init(self, terms, t0, t1, y0, args):
         # The energy budget (both methods; see their docstrings): the initial energy (J) and its
-        # size, the energy supplied so far, and the lowest potential energy so far.
+        # size, the energy supplied so far, and the lowest potential energy so far. Then, for
+        # `_one_solve`'s steps, the channel of its warm starts (zeros; see there).
         field = field_of(terms, self)
         x0, v0 = y0
         m, free = args
         u0 = field.potential_energy(x0, m, t0)
         k0 = _kinetic(v0, m, free)
         zero = jnp.zeros((), x0.dtype)
-        return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0))
+        guess = jnp.zeros_like(v0) if self._one_solve_applies(field) else None
+        return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0, guess))
 
     def _gained(self, e_start, size_start, supplied, u_low, k1, u1):
         """Whether the state after a step `(k1, u1)` (kinetic, potential energy, J) holds more
@@ -141,7 +148,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         return (k1 + u1) - e_start - supplied > self.energy_rtol * size + floor
 
     def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
-        (e_start, size_start), supplied, u_low = solver_state
+        (e_start, size_start), supplied, u_low, guess = solver_state
         (x0, v0), (x1, v1) = y0, jax.lax.stop_gradient(y1)
         m, free = args
         h = t1 - t0
@@ -153,12 +160,13 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         ok = result == diffrax.RESULTS.successful
         result = diffrax.RESULTS.where(ok & gained, diffrax.RESULTS.nonlinear_divergence, result)
         u_low = jnp.where(ok & ~gained, jnp.minimum(u_low, u1), u_low)
-        return ((e_start, size_start), jax.lax.stop_gradient(supplied), jax.lax.stop_gradient(u_low)), result
+        return ((e_start, size_start), jax.lax.stop_gradient(supplied), jax.lax.stop_gradient(u_low), guess), result
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del made_jump
         field = field_of(terms, self)
-        y1, result = _step(self, field, t0, t1, y0, args)
+        y1, result, guess = _step(self, field, t0, t1, y0, args, solver_state[3])
+        solver_state = (*solver_state[:3], guess)
         solver_state, result = self._checked(field, t0, t1, y0, y1, args, solver_state, result)
         # A failed step is not taken: the solve stops at the last good state, reported.
         ok = result == diffrax.RESULTS.successful
@@ -220,10 +228,12 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # succeeds, where float32's precision cannot reach `rtol` (stiff cloth's soft modes).
         options = {"preconditioner": preconditioner, "operator_norm": largest}
 
-        def solve(rhs, throw=False):
+        def solve(rhs, throw=False, guess=None):
             # (`ConjugateGradient` scales each right-hand side to a largest entry of 1, so that
-            # its tolerances are relative, in the derivative rules' solves too.)
-            sol = lx.linear_solve(operator, rhs, cg, options=options, throw=throw)
+            # its tolerances are relative, in the derivative rules' solves too. `guess`: where
+            # its iterations start, default zero.)
+            given = options if guess is None else {**options, "y0": guess}
+            sol = lx.linear_solve(operator, rhs, cg, options=given, throw=throw)
             return sol.value * mask, sol.result != lx.RESULTS.successful
 
         return solve
@@ -305,7 +315,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 # parts of its state are traced, then in its loop), and under `grad` again; a jitted step is
 # traced once for all of them. XLA inlines it, so the program it runs is the same.
 @eqx.filter_jit
-def _step(solver, field, t0, t1, y0, args):
+def _step(solver, field, t0, t1, y0, args, guess):
     x0, v0 = y0
     m, free = args
     h = t1 - t0
@@ -313,11 +323,10 @@ def _step(solver, field, t0, t1, y0, args):
     t = t0 + theta * h
     mask = jnp.asarray(free, x0.dtype)[:, None]
     mass = m[:, None]
-    iterations = solver.default_iterations if solver.iterations is None else solver.iterations
-    if field.reverse_mode and iterations == 1 and not solver.newton:
+    if solver._one_solve_applies(field):
         arrays, static = eqx.partition(field, eqx.is_array)
-        dv, failed = _one_solve(solver, static, arrays, x0, v0, m, mask, h, t)
-        return (x0 + h * (v0 + theta * dv), v0 + dv), _step_result(failed, jnp.zeros((), bool))
+        dv, failed, guess = _one_solve(solver, static, arrays, x0, v0, m, mask, h, t, guess)
+        return (x0 + h * (v0 + theta * dv), v0 + dv), _step_result(failed, jnp.zeros((), bool)), guess
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
     diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
@@ -328,7 +337,7 @@ def _step(solver, field, t0, t1, y0, args):
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
     v1 = v0 + dv
     x1 = x0 + h * (v0 + theta * dv)
-    return (x1, v1), result
+    return (x1, v1), result, guess
 
 
 def _diagonal(lin, mass, mask, alpha, beta, like):
@@ -350,6 +359,17 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 # with K̃ in reverse. The forward pass saves the pullback of the forces and the linearisation
 # (`jax.vjp`), so the reverse pass neither rebuilds them nor re-solves forward. Reverse mode
 # only (a `custom_vjp`): `_step` uses it where the forces carry their reverse rules.
+#
+# Warm starts. Consecutive steps' λ differ little (A changes little over a step, and the
+# cotangent of Δv is that of the state, smooth in time), and a transposed solve from zero takes
+# several times the forward solve's iterations on a loss's smooth cotangent. So each step's
+# transposed solve starts from the λ of the step after it, which the reverse pass has just
+# solved. It travels through a channel in the solver's state: `_one_solve` takes a `guess`
+# (N, d) and returns one (its value zeros); the rule returns λ as the cotangent of its `guess`
+# input, which the reverse pass of the step loop hands to the previous step's rule as the
+# cotangent of its `guess` output. The channel's values are constants (zeros; `init`'s under
+# `stop_gradient`) that enter nothing else, so no gradient sees them: a guess changes where
+# conjugate gradients start, not the solution they converge to (within their tolerances).
 
 
 def _forces_and_linearisation(field, x0, v0, m, mask, t):
@@ -364,24 +384,24 @@ def _one_solve_forward(solver, f0, lin, v0, m, mask, h):
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _one_solve(solver, static, arrays, x0, v0, m, mask, h, t):
-    """`(Δv, failed)` of the linearised step with one solve, for the vector field
-    `eqx.combine(arrays, static)`."""
+def _one_solve(solver, static, arrays, x0, v0, m, mask, h, t, guess):
+    """`(Δv, failed, zeros)` of the linearised step with one solve, for the vector field
+    `eqx.combine(arrays, static)`; `guess` and the zeros are the warm starts' channel (above)."""
     f0, lin = _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
     dv, failed, _ = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
-    return dv, failed
+    return dv, failed, jnp.zeros_like(guess)
 
 
-def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t):
+def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t, guess):
     state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
     (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
     dv, failed, (diagonal, coarse) = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
-    return (dv, failed), (pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h)
+    return (dv, failed, jnp.zeros_like(guess)), (pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h)
 
 
 def _one_solve_bwd(solver, static, residuals, cotangents):
     pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h = residuals
-    c_dv, _ = cotangents
+    c_dv, _, later = cotangents  # (`later`: the λ of the step after this one, the warm start)
     theta = solver.theta
     # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
     # pass has no result to report it in). Its preconditioner is the forward solve's, or, where
@@ -389,7 +409,7 @@ def _one_solve_bwd(solver, static, residuals, cotangents):
     if coarse is None:
         coarse = solver._coarse(lin, m, mask, h, v0.shape[1], reverse=True)
     solve = solver._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
-    lam, _ = solve(c_dv * mask, throw=True)
+    lam, _ = solve(c_dv * mask, throw=True, guess=later * mask)
 
     def residual(f0, lin, v0, m, h):
         alpha, beta = theta * h, (theta * h) ** 2
@@ -399,7 +419,7 @@ def _one_solve_bwd(solver, static, residuals, cotangents):
     _, residual_pullback = jax.vjp(residual, f0, lin, v0, m, h)
     c_f0, c_lin, c_v0, c_m, c_h = residual_pullback(lam)
     c_arrays, c_x0, c_v0_state, c_m_state, c_t = pullback((c_f0, c_lin))
-    return c_arrays, c_x0, c_v0 + c_v0_state, c_m + c_m_state, jnp.zeros_like(mask), c_h, c_t
+    return c_arrays, c_x0, c_v0 + c_v0_state, c_m + c_m_state, jnp.zeros_like(mask), c_h, c_t, lam
 
 
 _one_solve.defvjp(_one_solve_fwd, _one_solve_bwd)
