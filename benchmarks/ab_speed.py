@@ -39,7 +39,7 @@ import jax.numpy as jnp
 
 import jaxparticles as jp
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
-from _timing import interleaved_best_times
+from _timing import cpu_model, interleaved_best_times
 from benchmark import KD, KS, STEPS, build, final_positions, loss
 
 
@@ -109,7 +109,7 @@ def main(argv=None):
                 calls[f"{name} {kind}"] = call
         t = interleaved_best_times(calls, args.rounds)
     workload = "stiff cloth, ImplicitEuler, 60 steps" if args.stiff else f"{args.layout}, {STEPS} steps"
-    print(f"{side * side} particles, {workload} per call, best of {args.rounds} rounds")
+    print(f"{cpu_model()}; {side * side} particles, {workload} per call, best of {args.rounds} rounds")
     for kind in ("forward", "gradient"):
         print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
     print(f"gradient/forward: old {t['old gradient'] / t['old forward']:.2f}x, new {t['new gradient'] / t['new forward']:.2f}x")

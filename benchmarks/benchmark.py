@@ -11,6 +11,9 @@ biases no row against another):
   naive derivation, a row scatter);
 - `JAX, hand-written forces`: Witkin's force law written out, one scalar `segment_sum`
   per component, in a `lax.scan`;
+- `JAX, hand-written, unchecked indices`: the same with the gathers of both ends' rows and the
+  scalar segment sums told that every index is in bounds (`mode="promise_in_bounds"`), so XLA
+  emits no bounds checks;
 - `numpy`: vectorised, `np.bincount` scatters (10 steps per call);
 - `jaxparticles ... GridSprings`: the same cloth declared as a grid (`layout="grid"`): the
   stencil path, no gather/scatter;
@@ -43,7 +46,7 @@ import numpy as np
 
 import jaxparticles as jp
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
-from _timing import interleaved_best_times, peak_mib
+from _timing import cpu_model, interleaved_best_times, peak_mib
 from baselines import native
 
 DT, STEPS, KS, KD, DRAG, KG = 1e-3, 100, 50.0, 0.05, 0.001, 200.0
@@ -80,13 +83,14 @@ def loss(x, p):
     return jnp.mean((x - (p.x + TARGET_SHIFT)) ** 2)
 
 
-def to_particles(a, i, j, n):
+def to_particles(a, i, j, n, mode=None):
     """`+a_s` at `i_s`, `-a_s` at `j_s` for every pair `s`, per component: the hand-written
     baselines' scalar segment sums, `(S, d)` -> `(n, d)`."""
-    return jnp.stack([jax.ops.segment_sum(a[:, k], i, n) - jax.ops.segment_sum(a[:, k], j, n) for k in range(a.shape[1])], 1)
+    return jnp.stack([jax.ops.segment_sum(a[:, k], i, n, mode=mode) - jax.ops.segment_sum(a[:, k], j, n, mode=mode)
+                      for k in range(a.shape[1])], 1)
 
 
-def hand_step(p, springs, naive=False):
+def hand_step(p, springs, naive=False, unchecked=False):
     i, j = springs.pairs[:, 0], springs.pairs[:, 1]
     rest, n = springs.rest_length, p.n
     inv_m = (p.free / p.m)[:, None]
@@ -102,11 +106,17 @@ def hand_step(p, springs, naive=False):
                 return 0.5 * jnp.sum(kd * jnp.sum((v[i] - v[j]) * l, -1) ** 2 / jnp.maximum(jnp.sum(l * l, -1), 1e-30))
 
             return -jax.grad(energy)(x) - jax.grad(dissipation)(v)
-        l, ld = (x[i] - x[j], v[i] - v[j]) if separations is None else separations
+        if separations is not None:
+            l, ld = separations
+        elif unchecked:
+            get = lambda a, k: a.at[k].get(mode="promise_in_bounds")
+            l, ld = get(x, i) - get(x, j), get(v, i) - get(v, j)
+        else:
+            l, ld = x[i] - x[j], v[i] - v[j]
         length = jnp.sqrt(jnp.sum(l * l, -1))
         u = l / jnp.maximum(length, 1e-12)[:, None]
         fs = -(ks * (length - rest) + kd * jnp.sum(ld * u, -1))[:, None] * u
-        return to_particles(fs, i, j, n)
+        return to_particles(fs, i, j, n, mode="promise_in_bounds" if unchecked else None)
 
     def step(state, ks, kd, separations=None):
         """One step from `state` `(x, v)`; `separations` `(x[i] - x[j], v[i] - v[j])`, when
@@ -120,8 +130,8 @@ def hand_step(p, springs, naive=False):
     return step
 
 
-def hand_rollout(p, springs, naive=False, remat=False):
-    step = hand_step(p, springs, naive)
+def hand_rollout(p, springs, naive=False, remat=False, unchecked=False):
+    step = hand_step(p, springs, naive, unchecked)
     step = jax.checkpoint(step) if remat else step  # for gradients: store only each step's state
 
     def run(ks, kd, steps=STEPS):
@@ -223,7 +233,7 @@ def main(argv=None):
     ap.add_argument("--no-gradients", action="store_true", help="forward rows only")
     args = ap.parse_args(argv)
     jp.show_config()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; float32, dt={DT}, {STEPS} steps per call\n")
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({cpu_model()}); float32, dt={DT}, {STEPS} steps per call\n")
     for side in args.sides:
         p, system = build(side)
         _, grid_system = build(side, layout="grid")
@@ -239,6 +249,7 @@ def main(argv=None):
             "jaxparticles simulate, GridSprings (grid)": jax.jit(lambda ks, kd: ours(ks, kd, grid=True)),
             "JAX, -grad of summed energy (naive)": jax.jit(hand_rollout(p, springs, naive=True)),
             "JAX, hand-written forces": jax.jit(hand_rollout(p, springs)),
+            "JAX, hand-written, unchecked indices": jax.jit(hand_rollout(p, springs, unchecked=True)),
         }
         calls = {name: (lambda f=f: f(*theta)) for name, f in fwd.items()}
         np_steps = 10
@@ -265,6 +276,8 @@ def main(argv=None):
         loss_ours = lambda th, adjoint=None, grid=False: loss(ours(th[0], th[1], adjoint, grid), p)
         hand = hand_rollout(p, springs, remat=True)
         loss_hand = lambda th: loss(hand(th[0], th[1]), p)
+        unchecked = hand_rollout(p, springs, remat=True, unchecked=True)
+        loss_unchecked = lambda th: loss(unchecked(th[0], th[1]), p)
         th = jnp.stack(theta)
         every_step = diffrax.RecursiveCheckpointAdjoint(checkpoints=STEPS + 1)
         sqrt_ckpt = diffrax.RecursiveCheckpointAdjoint()  # diffrax's default: ~sqrt(2n) checkpoints
@@ -272,6 +285,7 @@ def main(argv=None):
             "pairs": jax.jit(lambda th: loss_ours(th)),
             "grid": jax.jit(lambda th: loss_ours(th, grid=True)),
             "hand": jax.jit(loss_hand),
+            "unchecked": jax.jit(loss_unchecked),
         }
         adjoint_name = "JAX hand-written adjoint, every step stored"
         gradients = (  # name, gradient function, the forward pass it is a ratio to
@@ -281,6 +295,7 @@ def main(argv=None):
             ("jaxparticles grid, sqrt(2n) checkpoints", jax.grad(lambda th: loss_ours(th, sqrt_ckpt, grid=True)), "grid"),
             ("jaxparticles grid, checkpoint every step", jax.grad(lambda th: loss_ours(th, every_step, grid=True)), "grid"),
             ("JAX hand-written scan, checkpoint per step", jax.grad(loss_hand), "hand"),
+            ("JAX unchecked indices, checkpoint per step", jax.grad(loss_unchecked), "unchecked"),
             (adjoint_name, hand_adjoint(p, springs), "hand"),
         )
         for name, grad, _ in gradients:

@@ -20,7 +20,6 @@ stderr over the six parameters, the minimum taken from the least-squares row.
 
 import json
 import pathlib
-import platform
 import subprocess
 import sys
 import time
@@ -32,18 +31,9 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
 
 import jaxparticles as jp  # noqa: E402
+from _timing import cpu_model  # noqa: E402
 from fit_spring_constants import (  # noqa: E402
     START_DAMPING, START_STIFFNESS, TRUE_DAMPING, TRUE_STIFFNESS, make_cloth, spring_params)
-
-
-def cpu_model() -> str:
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def problem():

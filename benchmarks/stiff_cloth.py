@@ -43,7 +43,7 @@ import numpy as np
 import jaxparticles as jp
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
-from _timing import best_time, peak_mib
+from _timing import best_time, cpu_model, peak_mib
 
 MASS, DAMPING, T1 = 0.5, 0.01, 1.0
 # diffrax.Kvaerno5's dense Jacobian: run on cloths up to this side.
@@ -121,7 +121,7 @@ def main(argv=None):
     ap.add_argument("--implicit-only", action="store_true",
                     help="only the implicit rows (no explicit rows, no search for the stable step)")
     args = ap.parse_args(argv)
-    print(f"jax {jax.__version__} on {jax.default_backend()}; float32; {args.side}x{args.side} cloth, "
+    print(f"jax {jax.__version__} on {jax.default_backend()} ({cpu_model()}); float32; {args.side}x{args.side} cloth, "
           f"{MASS} kg, damping {DAMPING} N s/m; times per second of motion")
     print(f"{'k (N/m)':>8}  {'solver':<34} {'dt (s)':>9} {'forward (s)':>12} {'gradient (s)':>13} "
           f"{'grad/fwd':>9} {'grad MiB':>9}  vs best explicit")

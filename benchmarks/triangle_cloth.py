@@ -37,7 +37,7 @@ import jaxparticles as jp
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent / "experiments"))
-from fit_speed import cpu_model  # noqa: E402
+from _timing import cpu_model  # noqa: E402
 
 MASS, T1, DT, THICKNESS = 0.3, 1.0, 1 / 60, 0.005
 BALL = jp.Sphere(jnp.zeros(3), 0.25)

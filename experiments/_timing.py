@@ -29,3 +29,17 @@ def peak_mib(compiled):
     """XLA's buffer assignment for a compiled function: temporaries + arguments + outputs (MiB)."""
     m = compiled.memory_analysis()
     return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2**20
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux: `/proc/cpuinfo`) and its core count, for a benchmark's header."""
+    import os
+    import platform
+
+    name = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{name}, {os.cpu_count()} cores"
