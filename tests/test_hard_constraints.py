@@ -450,13 +450,15 @@ def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
     assert float(jnp.min(free[1:, 1])) < -1e-3  # it fell
     height = lambda link: jnp.sum(run(link)[:20, 1])
     e = 1e-6
-    grad = jax.jit(jax.grad(height))(0.02)
+    # (The loss's scale is an argument: one compiled gradient for both scales below.)
+    scaled_grad = jax.jit(jax.grad(lambda link, scale: scale * height(link)))
+    grad = scaled_grad(0.02, 1.0)
     assert abs(float(grad)) > 1.0
     np.testing.assert_allclose(grad, (height(0.02 + e) - height(0.02 - e)) / (2 * e), rtol=1e-6)
     # The derivative is linear in the loss, and the reverse pass's solves, whose right-hand
     # sides are its cotangents, stop relative to those: a loss 2^-40 times smaller (far below
     # the solves' atol) has its gradient scaled by 2^-40, not truncated to 0.
-    tiny = jax.jit(jax.grad(lambda link: 2.0**-40 * height(link)))(0.02)
+    tiny = scaled_grad(0.02, 2.0**-40)
     np.testing.assert_allclose(tiny * 2.0**40, grad, rtol=1e-12)
 
 
