@@ -15,7 +15,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import numpy as np  # noqa: E402
 
 from _plotting import save, subplots  # noqa: E402
 from problems import CONVERGENCE_SOLVERS, measured_order  # noqa: E402
