@@ -33,7 +33,6 @@ import tarfile
 import tempfile
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -75,31 +74,25 @@ def calls_for(mod, side, layout):
 def stiff_calls_for(mod, side):
     """Zero-argument forward and gradient calls of the stiff-cloth benchmark's ImplicitEuler row
     (1 s at 1/60 s, k = 1e5 N/m), built with package `mod`."""
-    from stiff_cloth import DAMPING, MASS, T1
+    from stiff_cloth import DAMPING, T1, cloth, make_run
 
-    p, system = mod.scenes.cloth(side, side, mass=MASS, stiffness=1e5, damping=DAMPING, bend=True, layout="grid")
-    families = len(system.forces[1].offsets)
-
-    def final(th):
-        s = eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system,
-                        ((th[0],) * families, (th[1],) * families))
-        return mod.simulate(s, p, t1=T1, dt=1 / 60, solver=mod.ImplicitEuler()).x[-1]
-
-    stiff_loss = lambda th: jnp.mean((final(th) - p.x) ** 2)
+    p, system = cloth(side, 1e5, jp=mod)
+    _, _, stiff_loss = make_run(p, mod.ImplicitEuler(), 1 / 60, T1, jp=mod)
     fwd, grad = jax.jit(stiff_loss), jax.jit(jax.grad(stiff_loss))
     th = jnp.array([1e5, DAMPING])
-    return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}
+    return {"forward": lambda: fwd(th, system), "gradient": lambda: grad(th, system)}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("rev", help="git revision to compare against (e.g. HEAD~1, a commit hash)")
-    ap.add_argument("--side", type=int, default=128, help="cloth side: side^2 particles (default 128: 16k)")
+    ap.add_argument("--side", type=int, default=None,
+                    help="cloth side: side^2 particles (default 128: 16k; with --stiff, 64)")
     ap.add_argument("--layout", choices=["pairs", "grid"], default="pairs")
     ap.add_argument("--rounds", type=int, default=7, help="round-robin rounds; each time is the best of them")
     ap.add_argument("--stiff", action="store_true", help="the stiff cloth's implicit steps (side 64 unless --side)")
     args = ap.parse_args(argv)
-    side = (64 if "--side" not in (argv or sys.argv) else args.side) if args.stiff else args.side
+    side = args.side or (64 if args.stiff else 128)
     with tempfile.TemporaryDirectory() as root:
         old = old_package(args.rev, root)
         calls = {}

@@ -50,11 +50,13 @@ MASS, DAMPING, T1 = 0.5, 0.01, 1.0
 KVAERNO_MAX_SIDE = 16
 
 
-def cloth(side, k):
+def cloth(side, k, jp=jp):
+    """The workload's cloth at stiffness `k`, built with the package `jp` (`benchmarks/ab_speed.py`
+    passes an earlier version of it)."""
     return jp.scenes.cloth(side, side, mass=MASS, stiffness=k, damping=DAMPING, bend=True, layout="grid")
 
 
-def make_run(p, solver, dt, t1, controller=None):
+def make_run(p, solver, dt, t1, controller=None, jp=jp):
     kwargs = dict(solver=solver, t1=t1, dt=dt, throw=False)
     if controller is not None:
         kwargs.update(stepsize_controller=controller, max_steps=200_000)

@@ -35,7 +35,7 @@ if _TIMES_DIR:
     import json
     import time
 
-    _events = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "compiles": 0, "cache_hits": 0}
+    _events = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "compiles": 0}
     _names = {
         "/jax/core/compile/jaxpr_trace_duration": "trace",
         "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
@@ -49,12 +49,7 @@ if _TIMES_DIR:
             if key == "compile":
                 _events["compiles"] += 1
 
-    def _on_event(event, **kwargs):
-        if event == "/jax/compilation_cache/cache_hits":
-            _events["cache_hits"] += 1
-
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
-    jax.monitoring.register_event_listener(_on_event)
 
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(item, nextitem):

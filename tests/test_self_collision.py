@@ -67,7 +67,6 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     collision = jp.SelfCollision(tri, nl, h, k)
     got = float(jax.jit(lambda y: collision.potential_energy(y, None, 0.0))(jnp.asarray(x)))
     edges = mesh_edges(tri)
-    distance = jax.jit(segment_distance)  # (one program for the loop below, not one per operation)
     expected, pairs = 0.0, 0
     for p in range(len(x)):
         for t in tri:
@@ -78,7 +77,7 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     for i, e in enumerate(edges):
         for f in edges[i + 1:]:
             if not set(e) & set(f):
-                d = float(distance(*(jnp.asarray(x[q]) for q in (*e, *f))))
+                d = float(_segment_distance(*(jnp.asarray(x[q]) for q in (*e, *f))))
                 expected += 0.5 * k * max(h - d, 0.0) ** 2
                 pairs += d < h
     assert pairs > 50
@@ -90,7 +89,8 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     assert float(rest.potential_energy(jnp.asarray(flat), None, 0.0)) == 0.0
 
 
-_point_triangle_distance = jax.jit(point_triangle_distance)
+# (Jitted: one program for the brute-force loops, not one per operation.)
+_point_triangle_distance, _segment_distance = jax.jit(point_triangle_distance), jax.jit(segment_distance)
 
 
 def _point_triangle(x, p, t):
