@@ -308,12 +308,21 @@ def _loss(params, solver, problem, adjoint=diffrax.RecursiveCheckpointAdjoint())
 def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver):
     # Stiffness, damping, mass and an initial velocity, through linear (and Newton) solves
     # differentiated implicitly; two initial velocities batched with vmap, all under jit. Forward
-    # mode (diffrax.ForwardMode with jax.jacfwd) gives the same numbers as reverse mode.
+    # mode (diffrax.ForwardMode with jax.jvp) gives the same numbers as reverse mode.
+    # Both are linear in the loss and the tangent: grad(s L) = s grad(L), jvp(L, s t) = s jvp(L, t)
+    # for any s. The solves of the reverse pass have right-hand sides proportional to the loss's
+    # scale, and forward mode's tangent solves to the tangent's; with tolerances absolute in them,
+    # a tiny s would stop them at 0 and lose the derivative. (The scale is an argument: each mode
+    # runs one compiled program for both scales.)
     problem = _gradient_problem()
     v0s = jnp.array([[0.3, 0.2, 0.1], [-0.2, 0.0, 0.3]])
     base = (jnp.array(500.0), jnp.array(2.0), jnp.array(0.4))
-    grads = jax.jit(jax.vmap(jax.grad(lambda k, c, m, v0: _loss((k, c, m, v0), solver, problem), argnums=(0, 1, 2, 3)),
-                             in_axes=(None, None, None, 0)))(*base, v0s)
+    tiny = 1e-20
+    grads_of = jax.jit(jax.vmap(jax.grad(lambda k, c, m, v0, s: s * _loss((k, c, m, v0), solver, problem), argnums=(0, 1, 2, 3)),
+                                in_axes=(None, None, None, 0, None)))
+    grads = grads_of(*base, v0s, 1.0)
+    for scaled, exact in zip(grads_of(*base, v0s, tiny), grads):
+        np.testing.assert_allclose(scaled / tiny, exact, rtol=1e-6)
     for b, v0 in enumerate(v0s):
         params = (*base, v0)
         f = lambda params: float(_loss(params, solver, problem))
@@ -326,44 +335,10 @@ def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver
             np.testing.assert_allclose(grads[i][b], difference(i, e) / e, rtol=1e-6, err_msg=name)
         for a in range(3):
             np.testing.assert_allclose(grads[3][b][a], difference(3, 1e-3 * jnp.eye(3)[a]) / 1e-3, rtol=1e-6, atol=1e-10)
-    if isinstance(solver, jp.ImplicitEuler):  # (the same linear-solve rule for the others: checked once)
-        forward = jax.jacfwd(lambda k: _loss((k, *base[1:], v0s[0]), solver, problem, diffrax.ForwardMode()))(base[0])
-        np.testing.assert_allclose(forward, grads[0][0], rtol=1e-8)
-
-
-@pytest.mark.parametrize("solver", [jp.ImplicitEuler(), jp.ImplicitMidpoint(), jp.ImplicitMidpoint(newton=True)],
-                         ids=["euler", "midpoint", "midpoint-newton"])
-def test_gradients_do_not_depend_on_the_scale_of_the_loss(x64, solver):
-    # The derivative is linear in the loss: grad(s L) = s grad(L) for any s. The solves of the
-    # reverse pass (and forward mode's tangent solves) have right-hand sides proportional to s;
-    # with tolerances absolute in them, a tiny s would stop them at 0 and lose the gradient.
-    # Default tolerances, a 6 x 6 grid cloth at k = 1e5 N/m from random velocities (stretching,
-    # so the damping matters; the two-level preconditioner on),
-    # in reverse mode (the default adjoint) and forward mode.
-    p, system = jp.scenes.cloth(6, 6, mass=0.5, stiffness=1e5, damping=2.0, bend=True, layout="grid")
-    p = jp.Particles(p.x, 0.3 * jax.random.normal(jax.random.key(0), p.x.shape) * p.free[:, None], p.m, p.pinned)
-    solver = eqx.tree_at(lambda s: s.two_level, solver, True, is_leaf=lambda v: v is None)
-    families = len(system.forces[1].offsets)
-
-    def loss(theta, adjoint):
-        s = eqx.tree_at(lambda s: (s.forces[1].stiffness, s.forces[1].damping), system,
-                        ((theta[0],) * families, (theta[1],) * families))
-        x = jp.simulate(s, p, solver=solver, t1=0.25, dt=1 / 60, adjoint=adjoint).x[-1]
-        return jnp.mean((x - p.x) ** 2)
-
-    theta = jnp.array([1e5, 2.0])
-    # (The scale is an argument, so both scales run one compiled program per mode.)
-    reverse_of = jax.jit(jax.grad(lambda th, scale: scale * loss(th, diffrax.RecursiveCheckpointAdjoint())))
-    forward_of = jax.jit(jax.jacfwd(lambda th, scale: scale * loss(th, diffrax.ForwardMode())))
-    for scale in (1.0, 1e-12):
-        reverse = reverse_of(theta, jnp.asarray(scale)) / scale
-        forward = forward_of(theta, jnp.asarray(scale)) / scale
-        if scale == 1.0:
-            expected = forward
-            np.testing.assert_allclose(reverse, expected, rtol=1e-6)
-        else:
-            np.testing.assert_allclose(reverse, expected, rtol=1e-6)
-            np.testing.assert_allclose(forward, expected, rtol=1e-6)
+    forward_of = jax.jit(lambda k, dk: jax.jvp(lambda k: _loss((k, *base[1:], v0s[0]), solver, problem, diffrax.ForwardMode()),
+                                               (k,), (dk,))[1])
+    np.testing.assert_allclose(forward_of(base[0], 1.0), grads[0][0], rtol=1e-8)
+    np.testing.assert_allclose(forward_of(base[0], tiny) / tiny, grads[0][0], rtol=1e-6)
 
 
 def _grid_cloth(nx, ny, k, layout="grid"):
@@ -457,21 +432,25 @@ def test_reverse_only_two_level_solves_give_the_jacobi_gradient(x64, monkeypatch
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):
     # A stiff 10 x 10 grid cloth stepped with the two-level preconditioner (blocks of 2 x 2) and
     # with Jacobi's alone takes the same implicit steps, and the gradient through the two-level
-    # solves equals central differences: the preconditioner changes iterations, not solutions.
+    # solves equals central differences, at any scale of the loss: the preconditioner changes
+    # iterations, not solutions.
     run = lambda system, two_level: jp.simulate(system, p, t1=0.5, dt=1 / 60, solver=jp.ImplicitEuler(
         rtol=1e-12, atol=1e-12, two_level=two_level)).x[-1]
     p, grid = _grid_cloth(10, 10, 1e4)
 
-    def loss(k):  # (the final positions as auxiliary output: one program for both)
+    def loss(k, scale):  # (the final positions as auxiliary output: one program for both)
         families = len(grid.forces[1].offsets)
         x = run(eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families), True)
-        return jnp.sum(x[:, 2]), x
+        return scale * jnp.sum(x[:, 2]), x
 
     both = jax.jit(jax.value_and_grad(loss, has_aux=True))
     k, e = 1e4, 10.0
-    (_, x), grad = both(k)
+    (_, x), grad = both(k, 1.0)
     np.testing.assert_allclose(x, run(grid, False), atol=1e-9)
-    value = lambda k: both(k)[0][0]
+    # The gradient is linear in the loss through the two-level transposed solves too.
+    tiny = 1e-20
+    np.testing.assert_allclose(both(k, tiny)[1] / tiny, grad, rtol=1e-6)
+    value = lambda k: both(k, 1.0)[0][0]
     fd = (-value(k + 2 * e) + 8 * value(k + e) - 8 * value(k - e) + value(k - 2 * e)) / (12 * e)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
 
