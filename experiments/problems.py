@@ -4,6 +4,7 @@ and the assertion a test makes are about the same system."""
 import functools
 
 import diffrax
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -88,15 +89,18 @@ def nearest_non_adjacent(x, triangles) -> float:
     """The smallest distance (m) from any vertex of positions `x` `(N, 3)` to a triangle of
     `triangles` `(T, 3)` it is not part of, by brute force over every such pair: how close a
     mesh came to passing through itself."""
-    import jax
-
-    from jaxparticles._forces.self_collision import point_triangle_distance
-
     tri = np.asarray(triangles)
     P = np.repeat(np.arange(len(x)), len(tri))
     T = np.tile(np.arange(len(tri)), len(x))
     keep = ~np.any(tri[T] == P[:, None], axis=1)
     P, T = P[keep], T[keep]
-    xs = jnp.asarray(x)
-    distances = jax.jit(jax.vmap(point_triangle_distance))(xs[P], xs[tri[T, 0]], xs[tri[T, 1]], xs[tri[T, 2]])
-    return float(jnp.min(distances))
+    return float(_nearest(jnp.asarray(x), P, tri[T]))
+
+
+@jax.jit
+def _nearest(x, points, triangles):
+    # (One program per mesh, whatever the positions: the frames of a run share it.)
+    from jaxparticles._forces.self_collision import point_triangle_distance
+
+    d = jax.vmap(point_triangle_distance)(x[points], x[triangles[:, 0]], x[triangles[:, 1]], x[triangles[:, 2]])
+    return jnp.min(d)

@@ -4,6 +4,7 @@ another against its closed form (explicit and implicit steps, and the gradient o
 in the stiffness), a strip piling onto the floor that never passes through itself, and the
 gradient of a drape held up by self-collision against finite differences."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -131,9 +132,10 @@ def test_a_triangle_rests_where_the_repulsion_carries_its_weight(x64, solver, dt
         np.testing.assert_allclose(float(jax.grad(height)(jnp.asarray(k))), m * 9.81 / k**2, rtol=1e-3)
 
 
-def _strip(collide, nx=4, ny=16, size=0.45, thickness=0.02):
+def _strip(stiffness, nx=4, ny=16, size=0.45, thickness=0.02):
     """A 4 x 16 triangle strip held nearly upright (tilted 14 degrees), its foot 3 cm above the
-    floor, to fall and pile onto itself."""
+    floor, to fall and pile onto itself; its self-collision's stiffness `stiffness` (N/m), 0 for
+    none (with no energy, force or Hessian: the same motion as no `SelfCollision`)."""
     h = size / (ny - 1)
     i, j = np.meshgrid(np.arange(nx), np.arange(ny))
     i, j = i.ravel(), j.ravel()
@@ -144,7 +146,7 @@ def _strip(collide, nx=4, ny=16, size=0.45, thickness=0.02):
     tri = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
     p, s = jp.scenes.cloth_mesh(vertices=verts, triangles=tri, uv=uv, mass=0.1, bend=1e-4, stretch=(300.0, 300.0),
                                 shear=30.0)
-    forces = list(s.forces) + ([jp.SelfCollision(tri, jp.neighbor_list(p.x, 10.0), thickness, 1e3)] if collide else [])
+    forces = list(s.forces) + [jp.SelfCollision(tri, jp.neighbor_list(p.x, 10.0), thickness, stiffness)]
     return p, jp.System(forces, colliders=[jp.Plane(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]))]), tri
 
 
@@ -152,17 +154,19 @@ def test_a_strip_piling_on_the_floor_never_passes_through_itself():
     # The strip falls onto the floor and folds onto itself (1 s, backward Euler at 4 ms, float32;
     # its fastest vertex moves under 1 cm a step, half the thickness).
     # With self-collision no vertex comes nearer than half the thickness to a triangle it is
-    # not part of, at any saved frame; without, layers pass through each other (distance 0).
+    # not part of, at any saved frame; without (stiffness 0), layers pass through each other
+    # (distance 0). (The stiffness is an argument of one compiled program for both runs.)
     ts = jnp.linspace(0.0, 1.0, 21)[1:]
+    p, system, tri = _strip(1e3)
+    run = eqx.filter_jit(lambda system: jp.simulate(system, p, 1.0, 0.004, solver=jp.ImplicitEuler(), saveat=ts).x)
     nearest = {}
-    for collide in (True, False):
-        p, system, tri = _strip(collide)
-        traj = jp.simulate(system, p, 1.0, 0.004, solver=jp.ImplicitEuler(), saveat=ts)
-        nearest[collide] = [nearest_non_adjacent(np.asarray(x), tri) for x in traj.x]
-        if collide:
-            assert float(jnp.max(traj.x[-1][:, 2])) < 0.1  # it has fallen and piled up
-    assert min(nearest[True]) > 0.5 * 0.02, nearest[True]
-    assert min(nearest[False]) < 0.002, nearest[False]
+    for stiffness in (1e3, 0.0):
+        xs = run(eqx.tree_at(lambda s: s.forces[-1].stiffness, system, jnp.asarray(stiffness, jnp.float32)))
+        nearest[stiffness] = [nearest_non_adjacent(np.asarray(x), tri) for x in xs]
+        if stiffness:
+            assert float(jnp.max(xs[-1][:, 2])) < 0.1  # it has fallen and piled up
+    assert min(nearest[1e3]) > 0.5 * 0.02, nearest[1e3]
+    assert min(nearest[0.0]) < 0.002, nearest[0.0]
 
 
 def _grid(n, size, z):
