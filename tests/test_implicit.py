@@ -404,55 +404,47 @@ def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64):
     _galerkin_check(system, p.m, jnp.asarray(mask), x, v, agg, rng)
 
 
-def test_reverse_only_two_level_solves_give_the_jacobi_gradient(x64, monkeypatch):
-    # Between MIN_TWO_LEVEL_REVERSE and MIN_TWO_LEVEL particles the forward solves use Jacobi's
-    # preconditioner and the reverse pass's transposed solves the two-level one (a Cholesky
-    # factor in the gradient's program, none in the forward's): the gradient equals the one
-    # with Jacobi's throughout. (The thresholds lowered to this 10 x 10 cloth; a step budget of
-    # its own, so that no step compiled under the real thresholds is reused.)
+def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64, monkeypatch):
+    # A stiff 10 x 10 grid cloth stepped with the two-level preconditioner (blocks of 2 x 2) and
+    # with Jacobi's alone takes the same implicit steps, and the gradient through the two-level
+    # solves equals central differences, at any scale of the loss: the preconditioner changes
+    # iterations, not solutions.
+    # Between MIN_TWO_LEVEL_REVERSE and MIN_TWO_LEVEL particles (`two_level=None`) the forward
+    # solves use Jacobi's preconditioner and the reverse pass's transposed solves the two-level
+    # one (a Cholesky factor in the gradient's program, none in the forward's): that gradient
+    # equals the one with the two-level preconditioner throughout. (The reverse threshold lowered
+    # to this cloth; a step budget of its own, so that no step compiled under the real
+    # thresholds is reused.)
     from jaxparticles._solver import implicit
     monkeypatch.setattr(implicit, "MIN_TWO_LEVEL_REVERSE", 100)
     p, grid = _grid_cloth(10, 10, 1e4)
     families = len(grid.forces[1].offsets)
 
-    def loss(k, two_level):
+    def run(k, two_level):
         system = eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families)
         solver = jp.ImplicitEuler(rtol=1e-12, atol=1e-12, two_level=two_level, max_cg_steps=997)
-        return jnp.sum(jp.simulate(system, p, t1=0.25, dt=1 / 60, solver=solver).x[-1, :, 2])
+        return jp.simulate(system, p, t1=0.5, dt=1 / 60, solver=solver).x[-1]
 
-    k = jnp.asarray(1e4)
-    # (Each program traced once: its jaxpr is inspected, then the same trace is compiled and run.)
-    reverse_only, jacobi = (jax.jit(jax.grad(loss), static_argnums=1).trace(k, two_level) for two_level in (None, False))
-    assert "cholesky" in str(reverse_only.jaxpr)
-    assert "cholesky" not in str(jax.make_jaxpr(loss, static_argnums=1)(k, None))
-    assert "cholesky" not in str(jacobi.jaxpr)
-    np.testing.assert_allclose(reverse_only.lower().compile()(k), jacobi.lower().compile()(k), rtol=1e-9)
-
-
-def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64):
-    # A stiff 10 x 10 grid cloth stepped with the two-level preconditioner (blocks of 2 x 2) and
-    # with Jacobi's alone takes the same implicit steps, and the gradient through the two-level
-    # solves equals central differences, at any scale of the loss: the preconditioner changes
-    # iterations, not solutions.
-    run = lambda system, two_level: jp.simulate(system, p, t1=0.5, dt=1 / 60, solver=jp.ImplicitEuler(
-        rtol=1e-12, atol=1e-12, two_level=two_level)).x[-1]
-    p, grid = _grid_cloth(10, 10, 1e4)
-
-    def loss(k, scale):  # (the final positions as auxiliary output: one program for both)
-        families = len(grid.forces[1].offsets)
-        x = run(eqx.tree_at(lambda s: s.forces[1].stiffness, grid, (k,) * families), True)
+    def loss(k, scale, two_level):  # (the final positions as auxiliary output: one program for both)
+        x = run(k, two_level)
         return scale * jnp.sum(x[:, 2]), x
 
-    both = jax.jit(jax.value_and_grad(loss, has_aux=True))
-    k, e = 1e4, 10.0
+    k, e = jnp.asarray(1e4), 10.0
+    # (Each program traced once: its jaxpr is inspected, then the same trace is compiled and run.)
+    both, reverse_only = (jax.jit(jax.value_and_grad(loss, has_aux=True), static_argnums=2).trace(k, 1.0, two_level)
+                          for two_level in (True, None))
+    assert "cholesky" in str(reverse_only.jaxpr)
+    assert "cholesky" not in str(jax.make_jaxpr(run, static_argnums=1)(k, None))
+    both = both.lower().compile()
     (_, x), grad = both(k, 1.0)
-    np.testing.assert_allclose(x, run(grid, False), atol=1e-9)
+    np.testing.assert_allclose(x, jax.jit(run, static_argnums=1)(k, False), atol=1e-9)
     # The gradient is linear in the loss through the two-level transposed solves too.
     tiny = 1e-20
     np.testing.assert_allclose(both(k, tiny)[1] / tiny, grad, rtol=1e-6)
     value = lambda k: both(k, 1.0)[0][0]
     fd = (-value(k + 2 * e) + 8 * value(k + e) - 8 * value(k - e) + value(k - 2 * e)) / (12 * e)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
+    np.testing.assert_allclose(reverse_only.lower().compile()(k, 1.0)[1], grad, rtol=1e-9)
 
 
 def test_pinned_particles_stay_exactly_put_and_coincident_particles_stay_finite():
