@@ -120,16 +120,17 @@ def test_a_triangle_rests_where_the_repulsion_carries_its_weight(x64, solver, dt
     # And the gradient of that height in k through the implicit steps is m g / k^2.
     k, m, h = 100.0, 0.01, 0.01
     p, system = _resting_triangles(k, m)
-    final = jp.simulate(system, p, 3.0, dt, solver=solver).x[-1]
+
+    def end(k):  # the first small-triangle vertex's height, with all final positions as aux
+        x = jp.simulate(eqx.tree_at(lambda s: s.forces[2].stiffness, system, k), p, 3.0, dt, solver=solver).x[-1]
+        return x[3, 2], x
+
+    if isinstance(solver, jp.ImplicitEuler):  # (one program for the motion and its gradient)
+        (_, final), grad = jax.jit(jax.value_and_grad(end, has_aux=True))(jnp.asarray(k))
+        np.testing.assert_allclose(float(grad), m * 9.81 / k**2, rtol=1e-3)
+    else:
+        final = jax.jit(end)(jnp.asarray(k))[1]
     np.testing.assert_allclose(np.asarray(final[3:, 2]), h - m * 9.81 / k, rtol=1e-4)
-    if isinstance(solver, jp.ImplicitEuler):
-        import equinox as eqx
-
-        def height(k):
-            s = eqx.tree_at(lambda s: s.forces[2].stiffness, system, k)
-            return jp.simulate(s, p, 3.0, dt, solver=solver).x[-1, 3, 2]
-
-        np.testing.assert_allclose(float(jax.grad(height)(jnp.asarray(k))), m * 9.81 / k**2, rtol=1e-3)
 
 
 def _strip(stiffness, nx=4, ny=16, size=0.45, thickness=0.02):
