@@ -10,6 +10,7 @@ import numpy as np
 import optimistix as optx
 
 import jaxparticles as jp
+from jaxparticles._forces.self_collision import point_triangle_distance
 
 _NEWTON = dict(root_finder=optx.Newton(rtol=1e-13, atol=1e-13))
 # jaxparticles' implicit steps with their linear (and Newton) solves far below the errors measured.
@@ -100,7 +101,5 @@ def nearest_non_adjacent(x, triangles) -> float:
 @jax.jit
 def _nearest(x, points, triangles):
     # (One program per mesh, whatever the positions: the frames of a run share it.)
-    from jaxparticles._forces.self_collision import point_triangle_distance
-
     d = jax.vmap(point_triangle_distance)(x[points], x[triangles[:, 0]], x[triangles[:, 1]], x[triangles[:, 2]])
     return jnp.min(d)

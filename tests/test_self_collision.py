@@ -185,7 +185,6 @@ def test_a_drape_held_up_by_self_collision_has_the_finite_difference_gradient_in
     # height with respect to the bending stiffness (through the implicit steps' solves and the
     # self-collision's energy and Hessian) equals central differences.
     import diffrax
-    import equinox as eqx
 
     top, top_tri = _grid(5, 0.2, 0.015)
     patch, patch_tri = _grid(3, 0.08, 0.0)

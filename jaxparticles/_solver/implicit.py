@@ -357,8 +357,10 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 #     h f - K̃ (θh² v + θ²h² Δv) - θh D̃ Δv - M Δv,
 # where lineax's rule for the solve and the right-hand side's own derivative take two products
 # with K̃ in reverse. The forward pass saves the pullback of the forces and the linearisation
-# (`jax.vjp`), so the reverse pass neither rebuilds them nor re-solves forward. Reverse mode
-# only (a `custom_vjp`): `_step` uses it where the forces carry their reverse rules.
+# (`jax.vjp`), so the rule's reverse pass neither rebuilds them nor re-solves forward. (The step
+# loop's reverse pass does rerun the rule's forward pass, solve included, from each step's
+# checkpoint: diffrax's checkpoints hold states, not residuals.) Reverse mode only (a
+# `custom_vjp`): `_step` uses it where the forces carry their reverse rules.
 #
 # Warm starts. Consecutive steps' λ differ little (A changes little over a step, and the
 # cotangent of Δv is that of the state, smooth in time), and a transposed solve from zero takes
