@@ -360,10 +360,10 @@ def _grid_cloth(nx, ny, k, layout="grid"):
 
 def _galerkin_check(system, m, mask, x, v, agg, rng):
     """The coarse matrix of `system`'s step matrix at (x, v) against P^T S A S P, with A formed
-    column by column from its matrix-free product; restrict and prolong against P^T and P."""
+    column by column from its matrix-free product; restrict and prolong against P^T and P (P the
+    aggregates' modes, `agg.basis()`, on each component)."""
     h = 1 / 60
     N, d = x.shape
-    groups, G = agg.groups(), agg.n_groups
 
     @jax.jit
     def both(x, v):
@@ -377,43 +377,53 @@ def _galerkin_check(system, m, mask, x, v, agg, rng):
         return A, coarse_matrix(lin, h, h * h, agg, m, mask, d)
 
     A, coarse = map(np.asarray, both(x, v))
-    P = np.kron(np.eye(G)[groups], np.eye(d))
+    basis = agg.basis()
+    P = np.kron(basis, np.eye(d))
     np.testing.assert_allclose(coarse, P.T @ A @ P, rtol=1e-12, atol=1e-12 * np.abs(A).max())
-    z = np.asarray(rng.normal(size=(G, d)))
-    np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15)
+    z = np.asarray(rng.normal(size=(basis.shape[1], d)))
+    # (with linear modes each node's value is a sum of products: rounding, not equality)
+    np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15,
+                               atol=1e-15 * np.abs(z).max())
     np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12)
 
 
-def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64):
+@pytest.mark.parametrize("linear", [False, True])
+def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64, linear):
     # A 20 x 12 grid cloth (blocks of 2 rows x 3 columns, 2 x 2 at the last column: 42
-    # aggregates), pinned at two corners, with extra springs between random particles (on the
-    # pair path), at a disturbed state (springs stretched and compressed, moving): the coarse
-    # matrix, summed over the grid's blocks for the grid families (bend springs two nodes long,
-    # as long as a block) and scattered for the other pairs, equals P^T S A S P, S the free
-    # particles and P the aggregates' prolongation.
+    # aggregates; with linear modes blocks of 2 x 4, 30 aggregates of 3 modes), pinned at two
+    # corners, with extra springs between random particles (on the pair path), at a disturbed
+    # state (springs stretched and compressed, moving): the coarse matrix, summed over the
+    # grid's blocks for the grid families (bend springs two nodes long, as long as a block) and
+    # scattered for the other pairs, equals P^T S A S P, S the free particles and P the
+    # aggregates' prolongation.
     p, cloth = _grid_cloth(20, 12, 3e3)
     rng = np.random.default_rng(3)
     extra = jp.Springs(jnp.asarray(rng.choice(240, size=(30, 2), replace=False)), 500.0, 1.0, 0.3)
     system = jp.System([*cloth.forces, extra])
     x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
     v = jnp.asarray(rng.normal(size=p.x.shape))
-    agg = Aggregation(cloth.forces[1].shape)
-    assert agg.n_groups == 42 and np.bincount(agg.groups()).tolist() == ([6] * 6 + [4]) * 6
+    agg = Aggregation(cloth.forces[1].shape, linear)
+    if linear:
+        assert agg.counts == (6, 5) and agg.n_modes == 3 and agg.basis().shape == (240, 90)
+    else:
+        assert agg.n_groups == 42 and np.bincount(agg.groups()).tolist() == ([6] * 6 + [4]) * 6
     _galerkin_check(system, p.m, jnp.asarray(p.free, x.dtype), x, v, agg, rng)
 
 
-def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64):
+@pytest.mark.parametrize("linear", [False, True])
+def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64, linear):
     # A 9 x 7 x 6 soft-body lattice on the grid path (13 families: edges, face and body
     # diagonals, in all sign combinations), in blocks of 2 x 2 x 3 (3 x 4 x 3 = 36 aggregates,
-    # uneven at the ends), with 20 random particles pinned, at a disturbed state.
+    # uneven at the ends; with linear modes 2 x 3 x 3, 27 aggregates of 4 modes), with 20
+    # random particles pinned, at a disturbed state.
     p, system = jp.scenes.lattice(9, 7, 6, stiffness=3e3, damping=2.0, layout="grid")
     rng = np.random.default_rng(5)
     x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
     v = jnp.asarray(rng.normal(size=p.x.shape))
     mask = np.ones(len(x))
     mask[rng.choice(len(x), size=20, replace=False)] = 0.0
-    agg = Aggregation(system.forces[1].shape)
-    assert agg.counts == (3, 4, 3) and len(system.forces[1].offsets) == 13
+    agg = Aggregation(system.forces[1].shape, linear)
+    assert agg.counts == ((3, 3, 3) if linear else (3, 4, 3)) and len(system.forces[1].offsets) == 13
     _galerkin_check(system, p.m, jnp.asarray(mask), x, v, agg, rng)
 
 

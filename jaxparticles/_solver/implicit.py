@@ -30,8 +30,9 @@ Jacobian by `jax.linearize`, `lineax.GMRES`), started from the linearised step: 
 energy whose stiffness grows from nothing within the step, such as `1 - cos θ` bending).
 
 Gradients flow through both solves by implicit differentiation (lineax's and optimistix's
-rules; with one linear solve a step and reverse-only forces, `_one_solve`'s rule, the same
-implicit function theorem in one pullback), never through the iterations. The conjugate
+rules; with one linear solve a step and reverse-only forces, `_one_step`'s rule, the same
+implicit function theorem in one pullback, which takes each step's Δv from the forward pass
+instead of solving for it again), never through the iterations. The conjugate
 gradients' tolerances are relative to each right-hand side, so the derivative rules' solves,
 whose right-hand sides are cotangents or tangents of any size, are as accurate as the step's.
 A step that fails is reported, raised or returned by `simulate` like every failure, never
@@ -57,7 +58,7 @@ import optimistix as optx
 
 from .._cg import ConjugateGradient
 from .._newton import LineSearchNewton
-from .._preconditioner import coarse_correction
+from .._preconditioner import Aggregation, CoarseCorrection, coarse_correction
 from .._relative import Relative
 from .._vector_field import field_of
 from .base import AbstractPartitionedSolver
@@ -67,11 +68,15 @@ from .base import AbstractPartitionedSolver
 # assembly and factorisation each step cost more than they save; about a 32 x 32 cloth the
 # two balance (see the solvers guide).
 MIN_TWO_LEVEL = 2048
-# Particles from which the transposed solves of a reverse pass (`_one_solve`'s rule) use it by
+# Particles from which the transposed solves of a reverse pass (`_one_step`'s rule) use it by
 # default. Their right-hand sides are cotangents of losses, smooth across the cloth, which is
 # what Jacobi alone is slowest on; the coarse correction pays for itself there from smaller
 # grids than in the forward solves (see the solvers guide).
 MIN_TWO_LEVEL_REVERSE = 1024
+# Steps of a reverse pass that share one factorisation of the coarse matrix on linear modes
+# (`_reverse_coarse`): it is built at the latest of them and reused at the earlier ones, whose
+# step matrices differ little from it.
+REVERSE_COARSE_STEPS = 10
 
 
 class AbstractImplicitSolver(AbstractPartitionedSolver):
@@ -123,22 +128,26 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         return self.newton
 
     def _one_solve_applies(self, field) -> bool:
-        """Whether each step is `_one_solve`'s: one linearised solve, with reverse-only forces."""
+        """Whether each step is `_one_step`'s: one linearised solve, with reverse-only forces."""
         iterations = self.default_iterations if self.iterations is None else self.iterations
         return field.reverse_mode and iterations == 1 and not self.newton
 
     def init(self, terms, t0, t1, y0, args):
         # The energy budget (both methods; see their docstrings): the initial energy (J) and its
         # size, the energy supplied so far, and the lowest potential energy so far. Then, for
-        # `_one_solve`'s steps, the channel of its warm starts (zeros; see there).
+        # `_one_step`'s steps, its channel (Δv, λ, flags), all zeros here (see there).
         field = field_of(terms, self)
         x0, v0 = y0
         m, free = args
         u0 = field.potential_energy(x0, m, t0)
         k0 = _kinetic(v0, m, free)
         zero = jnp.zeros((), x0.dtype)
-        guess = jnp.zeros_like(v0) if self._one_solve_applies(field) else None
-        return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0, guess))
+        channel = None
+        if self._one_solve_applies(field):
+            n = self._reverse_coarse_size(field, x0, v0, m, t0)
+            coarse = None if n is None else (jnp.zeros((n, n), v0.dtype), jnp.zeros(2, v0.dtype))
+            channel = (jnp.zeros_like(v0), jnp.zeros_like(v0), jnp.zeros(2, v0.dtype), coarse)
+        return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0, channel))
 
     def _gained(self, e_start, size_start, supplied, u_low, k1, u1):
         """Whether the state after a step `(k1, u1)` (kinetic, potential energy, J) holds more
@@ -147,9 +156,12 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         floor = 1e3 * jnp.finfo(k1.dtype).eps * size
         return (k1 + u1) - e_start - supplied > self.energy_rtol * size + floor
 
-    def _checked(self, field, t0, t1, y0, y1, args, solver_state, result):
-        (e_start, size_start), supplied, u_low, guess = solver_state
-        (x0, v0), (x1, v1) = y0, jax.lax.stop_gradient(y1)
+    def _budget(self, field, t0, t1, y0, y1, args, budget, ok):
+        """`(gained, budget)`: whether the step from `y0` to `y1` (taken where `ok`) gained more
+        energy than the budget `((e_start, size_start), supplied, u_low)` allows, and the budget
+        after it. No derivative flows through either."""
+        (e_start, size_start), supplied, u_low = budget
+        (x0, v0), (x1, v1) = jax.lax.stop_gradient((y0, y1))
         m, free = args
         h = t1 - t0
         xm, vm = 0.5 * (x0 + x1), 0.5 * (v0 + v1)
@@ -157,17 +169,20 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         supplied = supplied + h * jnp.abs(field.direct_power(xm, vm, m, t0 + 0.5 * h)) + jnp.abs(u1 - u_then)
         k1 = _kinetic(v1, m, free)
         gained = self._gained(e_start, size_start, supplied, u_low, k1, u1)
-        ok = result == diffrax.RESULTS.successful
-        result = diffrax.RESULTS.where(ok & gained, diffrax.RESULTS.nonlinear_divergence, result)
         u_low = jnp.where(ok & ~gained, jnp.minimum(u_low, u1), u_low)
-        return ((e_start, size_start), jax.lax.stop_gradient(supplied), jax.lax.stop_gradient(u_low), guess), result
+        return gained, ((e_start, size_start), jax.lax.stop_gradient(supplied), jax.lax.stop_gradient(u_low))
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del made_jump
         field = field_of(terms, self)
-        y1, result, guess = _step(self, field, t0, t1, y0, args, solver_state[3])
-        solver_state = (*solver_state[:3], guess)
-        solver_state, result = self._checked(field, t0, t1, y0, y1, args, solver_state, result)
+        if self._one_solve_applies(field):
+            y1, result, solver_state = _one_step_jit(self, field, t0, t1, y0, args, solver_state)
+            return y1, None, dict(y0=y0, y1=y1), solver_state, result
+        y1, result = _step(self, field, t0, t1, y0, args)
+        ok = result == diffrax.RESULTS.successful
+        gained, budget = self._budget(field, t0, t1, y0, y1, args, solver_state[:3], ok)
+        result = diffrax.RESULTS.where(ok & gained, diffrax.RESULTS.nonlinear_divergence, result)
+        solver_state = (*budget, solver_state[3])
         # A failed step is not taken: the solve stops at the last good state, reported.
         ok = result == diffrax.RESULTS.successful
         y1 = jax.tree.map(lambda new, old: jnp.where(ok, new, old), y1, y0)
@@ -181,12 +196,53 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         return (pick(self.rtol, tol), pick(self.atol, pick(self.rtol, tol)), pick(self.newton_rtol, tol),
                 pick(self.newton_atol, 1e-3 * tol))
 
-    def _coarse(self, lin, m, mask, h, d, reverse=False):
-        """The two-level preconditioner's coarse correction, or `None` (Jacobi's alone); with
-        `reverse`, for the transposed solves of a reverse pass."""
+    def _uses_two_level(self, n_particles, reverse=False):
         least = MIN_TWO_LEVEL_REVERSE if reverse else MIN_TWO_LEVEL
-        use = self.two_level if self.two_level is not None else m.shape[0] >= least
-        return coarse_correction(lin, self.theta * h, (self.theta * h) ** 2, m, mask[:, 0], d) if use else None
+        return self.two_level if self.two_level is not None else n_particles >= least
+
+    def _coarse(self, lin, m, mask, h, d):
+        """The forward solves' coarse correction (constant modes per block), or `None`
+        (Jacobi's alone)."""
+        if not self._uses_two_level(m.shape[0]):
+            return None
+        return coarse_correction(lin, self.theta * h, (self.theta * h) ** 2, m, mask[:, 0], d)
+
+    def _reverse_coarse_size(self, field, x0, v0, m, t0):
+        """The size of the reverse pass's coarse matrix (`_reverse_coarse`), or `None` where it
+        has none."""
+        if not self._uses_two_level(m.shape[0], reverse=True):
+            return None
+        shape = jax.eval_shape(lambda: field.linearise(x0, v0, m, t0)).grid_shape()
+        if shape is None or int(np.prod(shape)) != m.shape[0]:
+            return None
+        agg = Aggregation(shape, linear=True)
+        return agg.n_groups * agg.n_modes * x0.shape[1]
+
+    def _reverse_coarse(self, lin, m, mask, h, d, given):
+        r"""`(coarse, handed)`: the transposed solves' coarse correction and what to hand to the
+        previous step's (`given` from the next step's: the factor and `(ok, age)`), or `(None,
+        None)`.
+
+        Its modes are linear per block: the right-hand sides are a loss's smooth cotangents,
+        which constant modes leave to many iterations (see `jaxparticles._preconditioner`). Its
+        larger coarse matrix costs several times the constant one's to assemble and factorise,
+        so one factor serves `REVERSE_COARSE_STEPS` steps: where `given` is a factor
+        `1 <= age < REVERSE_COARSE_STEPS` steps old it is used, else one is built here (age 1).
+        A factor from a nearby step is still a symmetric positive definite preconditioner: it
+        changes iterations, not solutions."""
+        if given is None:
+            return None, None
+        factor, (ok, age) = given
+        mask = mask[:, 0]
+        reuse = (age >= 1) & (age < REVERSE_COARSE_STEPS)
+
+        def built():
+            coarse = coarse_correction(lin, self.theta * h, (self.theta * h) ** 2, m, mask, d, linear=True)
+            return coarse.L, coarse.ok, jnp.ones_like(age)
+
+        factor, ok, age = jax.lax.cond(reuse, lambda: (factor, ok > 0.5, age + 1), built)
+        coarse = CoarseCorrection(lin.grid_shape(), True, True, factor, ok, mask)
+        return coarse, (factor, jnp.stack([ok.astype(age.dtype), age]))
 
     def _solver_of(self, lin, diagonal, coarse, mask, mass, h):
         """`solve(rhs, throw=False) -> (Δ, failed)`: conjugate gradients with the step matrix
@@ -216,10 +272,13 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         tags = (lx.symmetric_tag, lx.positive_semidefinite_tag)
         struct = jax.ShapeDtypeStruct(diagonal.shape, diagonal.dtype)
         operator = lx.FunctionLinearOperator(matrix, struct, tags=tags)
+        # (The reciprocal once a solve: in every iteration a product, which XLA fuses with the
+        # vector work around it, where a quotient was a kernel of its own.)
+        jacobi = boost / diagonal
         if coarse is None:
-            preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(boost / diagonal), tags)
+            preconditioner = lx.TaggedLinearOperator(lx.DiagonalLinearOperator(jacobi), tags)
         else:
-            preconditioner = lx.FunctionLinearOperator(lambda r: boost * (r / diagonal + coarse(r)), struct, tags=tags)
+            preconditioner = lx.FunctionLinearOperator(lambda r: jacobi * r + boost * coarse(r), struct, tags=tags)
         rtol, atol, _, _ = self._tolerances(diagonal.dtype)
         cg = ConjugateGradient(rtol=rtol, atol=atol, norm=optx.rms_norm, max_steps=self.max_cg_steps)
 
@@ -315,7 +374,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 # parts of its state are traced, then in its loop), and under `grad` again; a jitted step is
 # traced once for all of them. XLA inlines it, so the program it runs is the same.
 @eqx.filter_jit
-def _step(solver, field, t0, t1, y0, args, guess):
+def _step(solver, field, t0, t1, y0, args):
     x0, v0 = y0
     m, free = args
     h = t1 - t0
@@ -323,10 +382,6 @@ def _step(solver, field, t0, t1, y0, args, guess):
     t = t0 + theta * h
     mask = jnp.asarray(free, x0.dtype)[:, None]
     mass = m[:, None]
-    if solver._one_solve_applies(field):
-        arrays, static = eqx.partition(field, eqx.is_array)
-        dv, failed, guess = _one_solve(solver, static, arrays, x0, v0, m, mask, h, t, guess)
-        return (x0 + h * (v0 + theta * dv), v0 + dv), _step_result(failed, jnp.zeros((), bool)), guess
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
     diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
@@ -337,7 +392,7 @@ def _step(solver, field, t0, t1, y0, args, guess):
         result = diffrax.RESULTS.where(result == diffrax.RESULTS.successful, newton_result, result)
     v1 = v0 + dv
     x1 = x0 + h * (v0 + theta * dv)
-    return (x1, v1), result, guess
+    return (x1, v1), result
 
 
 def _diagonal(lin, mass, mask, alpha, beta, like):
@@ -347,7 +402,7 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
     return jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, like)) * mask + (1 - mask))
 
 
-# -- one linearised solve with its own reverse rule ----------------------------------------------
+# -- one linearised solve a step, with its own reverse rule -------------------------------------
 #
 # With one solve a step (`ImplicitEuler`'s default) the step is Δv = A(s)⁻¹ b(s), s the state
 # and the system's parameters, A = M + θh D̃ + θ²h² K̃ and b = h f - θh² K̃ v, both from the same
@@ -356,60 +411,136 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 # r(·, Δv) at λ, one pullback through
 #     h f - K̃ (θh² v + θ²h² Δv) - θh D̃ Δv - M Δv,
 # where lineax's rule for the solve and the right-hand side's own derivative take two products
-# with K̃ in reverse. The forward pass saves the pullback of the forces and the linearisation
-# (`jax.vjp`), so the rule's reverse pass neither rebuilds them nor re-solves forward. (The step
-# loop's reverse pass does rerun the rule's forward pass, solve included, from each step's
-# checkpoint: diffrax's checkpoints hold states, not residuals.) Reverse mode only (a
-# `custom_vjp`): `_step` uses it where the forces carry their reverse rules.
+# with K̃ in reverse (`_linearised_solve`'s rule). Reverse mode only (`custom_vjp`s): `step`
+# uses it where the forces carry their reverse rules.
 #
-# Warm starts. Consecutive steps' λ differ little (A changes little over a step, and the
-# cotangent of Δv is that of the state, smooth in time), and a transposed solve from zero takes
-# several times the forward solve's iterations on a loss's smooth cotangent. So each step's
-# transposed solve starts from the λ of the step after it, which the reverse pass has just
-# solved. It travels through a channel in the solver's state: `_one_solve` takes a `guess`
-# (N, d) and returns one (its value zeros); the rule returns λ as the cotangent of its `guess`
-# input, which the reverse pass of the step loop hands to the previous step's rule as the
-# cotangent of its `guess` output. The channel's values are constants (zeros; `init`'s under
-# `stop_gradient`) that enter nothing else, so no gradient sees them: a guess changes where
-# conjugate gradients start, not the solution they converge to (within their tolerances).
+# The rule needs the step's Δv, not a solve for it. A step loop's reverse pass reruns each step
+# from its checkpoint (diffrax's checkpoints hold states, not solves), and a rerun that solved
+# again would cost a forward solve a step. So the whole step is one rule (`_one_step`), whose
+# forward pass saves its inputs alone: in the rerun nothing of its forward solve is used, and
+# the compiler drops it. Its reverse pass gets the step's Δv and whether it was taken through a
+# channel in the solver's state, `(Δv, λ, flags)` `((N, d), (N, d), (2,))`:
+#
+# - forward, each step writes its Δv and `flags = (1, taken)` into the channel it returns,
+#   which the next step receives;
+# - in reverse, each step's rule returns, as the cotangent of the channel it received, that
+#   channel's own Δv and flags (the previous step's) with its λ. The reverse pass of the step
+#   loop hands this to the previous step's rule as the cotangent of its channel output.
+#
+# So a rule whose channel cotangent has flags[0] == 1 has its own step's Δv and outcome. Where
+# none came (the loop's last step, whose channel output nothing uses; a step called on its own;
+# a channel fanned out to several steps, whose cotangents add up to flags[0] != 1) it solves
+# for Δv itself, as its forward pass did. λ is the transposed solve's warm start: consecutive
+# steps' λ differ little (A changes little over a step, and the cotangent of Δv is that of the
+# state, smooth in time), and a transposed solve from zero takes several times the forward
+# solve's iterations on a loss's smooth cotangent; each step's starts from the λ of the step
+# after it, which the reverse pass has just solved. The channel's values enter nothing else
+# (they are `init`'s constants, under `stop_gradient`, and each step's outputs), so no gradient
+# sees them: Δv and the flags are the values the forward pass computed, and a guess changes
+# where conjugate gradients start, not the solution they converge to (within their tolerances).
 
 
 def _forces_and_linearisation(field, x0, v0, m, mask, t):
     return field.total_force(x0, v0, m, mask[:, 0], t), field.linearise(x0, v0, m, t)
 
 
-def _one_solve_forward(solver, f0, lin, v0, m, mask, h):
+def _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget):
+    """`(x1, v1, Δv, failed, gained, budget)`: the linearised step from `(x0, v0)`, taken
+    (`x1, v1`) unless its solve `failed` or it `gained` energy beyond the budget."""
+    field = eqx.combine(arrays, static)
     theta = solver.theta
+    h = t1 - t0
+    f0, lin = _forces_and_linearisation(field, x0, v0, m, mask, t0 + theta * h)
     diagonal = _diagonal(lin, m[:, None], mask, theta * h, (theta * h) ** 2, v0)
-    dv, failed, _, coarse = solver._first_solve(f0, lin, diagonal, v0, m, mask, h)
-    return dv, failed, (diagonal, coarse)
+    dv, failed, _, _ = solver._first_solve(f0, lin, diagonal, v0, m, mask, h)
+    x1, v1 = x0 + h * (v0 + theta * dv), v0 + dv
+    gained, budget = solver._budget(field, t0, t1, (x0, v0), (x1, v1), (m, mask[:, 0]), budget, ~failed)
+    taken = ~failed & ~gained
+    x1, v1 = jnp.where(taken, x1, x0), jnp.where(taken, v1, v0)
+    return x1, v1, dv, failed, gained, budget
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _one_solve(solver, static, arrays, x0, v0, m, mask, h, t, guess):
-    """`(Δv, failed, zeros)` of the linearised step with one solve, for the vector field
-    `eqx.combine(arrays, static)`; `guess` and the zeros are the warm starts' channel (above)."""
-    f0, lin = _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
-    dv, failed, _ = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
-    return dv, failed, jnp.zeros_like(guess)
+def _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, channel):
+    """`(x1, v1, failed, gained, budget, channel)`: one linearised step of the vector field
+    `eqx.combine(arrays, static)` with its energy check (`AbstractImplicitSolver._budget`);
+    `channel` as above."""
+    x1, v1, dv, failed, gained, budget = _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget)
+    flags = jnp.stack([jnp.ones((), dv.dtype), (~failed & ~gained).astype(dv.dtype)])
+    return x1, v1, failed, gained, budget, (dv, jnp.zeros_like(dv), flags, jax.tree.map(jnp.zeros_like, channel[3]))
 
 
-def _one_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t, guess):
+def _one_step_fwd(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, channel):
+    out = _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, channel)
+    return out, (arrays, t0, t1, x0, v0, m, mask, budget, channel)
+
+
+def _one_step_bwd(solver, static, residuals, cotangents):
+    arrays, t0, t1, x0, v0, m, mask, budget, channel = residuals
+    c_x1, c_v1, _, _, _, (given_dv, later, flags, given_coarse) = cotangents
+    theta = solver.theta
+
+    def own():  # the step's own Δv and outcome, where no later step handed them back
+        _, _, dv, failed, gained, _ = _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget)
+        return dv, ~failed & ~gained
+
+    dv, taken = jax.lax.cond(flags[0] == 1, lambda: (given_dv, flags[1] > 0.5), own)
+    dv, taken = jax.lax.stop_gradient((dv, taken))
+
+    def step(arrays, t0, t1, x0, v0, m, guess):
+        h = t1 - t0
+        dv_s, guess_out = _linearised_solve(solver, static, arrays, x0, v0, m, mask, h, t0 + theta * h, guess, dv)
+        x1, v1 = x0 + h * (v0 + theta * dv_s), v0 + dv_s
+        return jnp.where(taken, x1, x0), jnp.where(taken, v1, v0), guess_out
+
+    zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
+    _, pullback = jax.vjp(step, arrays, t0, t1, x0, v0, m, zeros((later, given_coarse)))
+    c_arrays, c_t0, c_t1, c_x0, c_v0, c_m, (lam, handed) = pullback((c_x1, c_v1, (later, given_coarse)))
+    return (c_arrays, c_t0, c_t1, c_x0, c_v0, c_m, zeros(mask), zeros(budget),
+            (channel[0], lam, channel[2], handed))
+
+
+_one_step.defvjp(_one_step_fwd, _one_step_bwd)
+
+
+@eqx.filter_jit
+def _one_step_jit(solver, field, t0, t1, y0, args, solver_state):
+    """`_one_step` as a solver's step: `(y1, result, solver_state)`. (A compiled-program
+    boundary, as `_step` is.)"""
+    x0, v0 = y0
+    m, free = args
+    mask = jnp.asarray(free, x0.dtype)[:, None]
+    arrays, static = eqx.partition(field, eqx.is_array)
+    x1, v1, failed, gained, budget, channel = _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask,
+                                                        solver_state[:3], solver_state[3])
+    return (x1, v1), _step_result(failed, gained), (*budget, channel)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _linearised_solve(solver, static, arrays, x0, v0, m, mask, h, t, guess, dv):
+    """`(Δv, zeros)`: the linearised step's Δv, given (`dv`, the forward pass's) as its value,
+    with the implicit function theorem's rule for the vector field `eqx.combine(arrays,
+    static)`: the transposed solve starts from the cotangent of the zeros (`guess`'s
+    cotangent is its λ; the warm starts, above)."""
+    del solver, static, arrays, x0, v0, m, mask, h, t
+    return dv, jax.tree.map(jnp.zeros_like, guess)
+
+
+def _linearised_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t, guess, dv):
     state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
     (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
-    dv, failed, (diagonal, coarse) = _one_solve_forward(solver, f0, lin, v0, m, mask, h)
-    return (dv, failed, jnp.zeros_like(guess)), (pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h)
+    return (dv, jax.tree.map(jnp.zeros_like, guess)), (pullback, f0, lin, dv, v0, m, mask, h)
 
 
-def _one_solve_bwd(solver, static, residuals, cotangents):
-    pullback, f0, lin, diagonal, coarse, dv, v0, m, mask, h = residuals
-    c_dv, _, later = cotangents  # (`later`: the λ of the step after this one, the warm start)
+def _linearised_solve_bwd(solver, static, residuals, cotangents):
+    pullback, f0, lin, dv, v0, m, mask, h = residuals
+    c_dv, (later, given) = cotangents  # (the λ of the step after this one, the warm start; its coarse factor)
     theta = solver.theta
     # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
-    # pass has no result to report it in). Its preconditioner is the forward solve's, or, where
-    # that was Jacobi's alone, the reverse pass's own choice (`MIN_TWO_LEVEL_REVERSE`).
-    if coarse is None:
-        coarse = solver._coarse(lin, m, mask, h, v0.shape[1], reverse=True)
+    # pass has no result to report it in). Its preconditioner is the reverse pass's
+    # (`MIN_TWO_LEVEL_REVERSE`, `_reverse_coarse`).
+    diagonal = _diagonal(lin, m[:, None], mask, theta * h, (theta * h) ** 2, v0)
+    coarse, handed = solver._reverse_coarse(lin, m, mask, h, v0.shape[1], given)
     solve = solver._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
     lam, _ = solve(c_dv * mask, throw=True, guess=later * mask)
 
@@ -421,10 +552,11 @@ def _one_solve_bwd(solver, static, residuals, cotangents):
     _, residual_pullback = jax.vjp(residual, f0, lin, v0, m, h)
     c_f0, c_lin, c_v0, c_m, c_h = residual_pullback(lam)
     c_arrays, c_x0, c_v0_state, c_m_state, c_t = pullback((c_f0, c_lin))
-    return c_arrays, c_x0, c_v0 + c_v0_state, c_m + c_m_state, jnp.zeros_like(mask), c_h, c_t, lam
+    return (c_arrays, c_x0, c_v0 + c_v0_state, c_m + c_m_state, jnp.zeros_like(mask), c_h, c_t, (lam, handed),
+            jnp.zeros_like(dv))
 
 
-_one_solve.defvjp(_one_solve_fwd, _one_solve_bwd)
+_linearised_solve.defvjp(_linearised_solve_fwd, _linearised_solve_bwd)
 
 
 def _step_result(cg_failed, gained) -> diffrax.RESULTS:
