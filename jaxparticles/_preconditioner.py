@@ -139,8 +139,18 @@ class Aggregation:
         D = len(self.shape)
         g = self.blocked(a.reshape(*self.shape, *a.shape[1:]))
         places = tuple(1 + 2 * k for k in range(D))
-        # (each mode a product and a sum, which XLA fuses into one pass over `a`)
-        out = jnp.stack([(g * w).sum(axis=places) for w in self._blocked_modes(a.ndim - 1, a.dtype)], axis=D)
+        if not self.linear:
+            return g.sum(axis=places).reshape(self.n_groups, *a.shape[1:])
+        # Each linear mode varies along one axis: its sum is the sum over the other places
+        # (shared by all modes) weighted along that axis.
+        within = [g.sum(axis=tuple(p for p in places if p != 1 + 2 * k)) for k in range(D)]
+        modes = self.modes()
+        out = [within[0].sum(axis=1)]
+        for k in range(D):
+            xi = modes[(0,) * k + (slice(None),) + (0,) * (D - k - 1) + (1 + k,)]  # (s_k,)
+            out.append(jnp.tensordot(within[k], jnp.asarray(xi, a.dtype), axes=([1 + k], [0])))
+        # (each of `within[k]` is (c_0, ..., s_k, ..., c_{D-1}, ...): the block axes and axis k's places)
+        out = jnp.stack(out, axis=D)
         return out.reshape(self.n_groups * self.n_modes, *a.shape[1:])
 
     def prolong(self, z: Array) -> Array:
@@ -254,10 +264,10 @@ def coarse_matrix(lin, alpha, beta, agg: Aggregation, mass: Float[Array, "N"], m
 class CoarseCorrection(eqx.Module):
     r"""$r \mapsto P A_c^{-1} P^\top r$ `(N, d) -> (N, d)`: the coarse part of the two-level
     preconditioner on the blocks (and, with `linear`, linear modes) of a grid of `shape`, from
-    the Cholesky factor $A_c = L L^\top$: `L` itself, or with `inverse` $L^{-1}$, applied as
-    $L^{-\top} (L^{-1} r_c)$ (two dense products, where triangular solves would be two
-    sequential sweeps in every iteration); zero where the factorisation failed (`ok` false)
-    and on pinned particles (`mask` 0)."""
+    `L`: the Cholesky factor of $A_c = L L^\top$, or with `inverse` $A_c^{-1} = L^{-\top}
+    L^{-1}$ itself (one dense product in every iteration, where triangular solves are two
+    sequential sweeps); zero where the factorisation failed (`ok` false) and on pinned
+    particles (`mask` 0)."""
 
     shape: tuple[int, ...] = eqx.field(static=True)
     linear: bool = eqx.field(static=True)
@@ -271,7 +281,7 @@ class CoarseCorrection(eqx.Module):
         rc = agg.restrict(r * self.mask[:, None])
         flat = rc.reshape(-1)
         if self.inverse:
-            zc = self.L.T @ (self.L @ flat)
+            zc = self.L @ flat
         else:
             zc = jax.scipy.linalg.cho_solve((self.L, True), flat)
         return jnp.where(self.ok, agg.prolong(zc.reshape(rc.shape)) * self.mask[:, None], 0.0)
@@ -303,8 +313,10 @@ def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Arr
     L = jnp.linalg.cholesky(A)
     ok = jnp.all(jnp.isfinite(L))
     L = jnp.where(ok, L, jnp.eye(L.shape[0], dtype=L.dtype))
-    if linear:
-        L = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    if linear:  # the inverse, symmetric (positive definite as the product of a factor with itself)
+        L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+        inverse = L_inv.T @ L_inv
+        L = 0.5 * (inverse + inverse.T)
     return CoarseCorrection(tuple(shape), linear, linear, L, ok, mask)
 
 
