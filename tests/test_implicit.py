@@ -384,7 +384,8 @@ def _galerkin_check(system, m, mask, x, v, agg, rng):
     # (with linear modes each node's value is a sum of products: rounding, not equality)
     np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15,
                                atol=1e-15 * np.abs(z).max())
-    np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12,
+                               atol=1e-14 * np.abs(x).max())
 
 
 @pytest.mark.parametrize("linear", [False, True])
