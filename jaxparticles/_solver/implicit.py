@@ -411,8 +411,9 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 # r(·, Δv) at λ, one pullback through
 #     h f - K̃ (θh² v + θ²h² Δv) - θh D̃ Δv - M Δv,
 # where lineax's rule for the solve and the right-hand side's own derivative take two products
-# with K̃ in reverse (`_linearised_solve`'s rule). Reverse mode only (`custom_vjp`s): `step`
-# uses it where the forces carry their reverse rules.
+# with K̃ in reverse. The rule also pulls back the update x1 = x0 + h (v0 + θ Δv), v1 = v0 + Δv
+# (the state kept where the step was not taken) by hand. Reverse mode only (a `custom_vjp`):
+# `step` uses it where the forces carry their reverse rules.
 #
 # The rule needs the step's Δv, not a solve for it. A step loop's reverse pass reruns each step
 # from its checkpoint (diffrax's checkpoints hold states, not solves), and a rerun that solved
@@ -479,24 +480,48 @@ def _one_step_bwd(solver, static, residuals, cotangents):
     arrays, t0, t1, x0, v0, m, mask, budget, channel = residuals
     c_x1, c_v1, _, _, _, (given_dv, later, flags, given_coarse) = cotangents
     theta = solver.theta
+    h = t1 - t0
+    alpha, beta = theta * h, (theta * h) ** 2
+    mass = m[:, None]
+    state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
+    (f0, lin), state_pullback = jax.vjp(state, arrays, x0, v0, m, t0 + theta * h)
+    # The step matrix's solves, preconditioned as the reverse pass's (`MIN_TWO_LEVEL_REVERSE`,
+    # `_reverse_coarse`).
+    diagonal = _diagonal(lin, mass, mask, alpha, beta, v0)
+    coarse, handed = solver._reverse_coarse(lin, m, mask, h, v0.shape[1], given_coarse)
+    solve = solver._solver_of(lin, diagonal, coarse, mask, mass, h)
 
     def own():  # the step's own Δv and outcome, where no later step handed them back
-        _, _, dv, failed, gained, _ = _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget)
+        dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
+        y1 = (x0 + h * (v0 + theta * dv), v0 + dv)
+        gained, _ = solver._budget(eqx.combine(arrays, static), t0, t1, (x0, v0), y1, (m, mask[:, 0]), budget, ~failed)
         return dv, ~failed & ~gained
 
     dv, taken = jax.lax.cond(flags[0] == 1, lambda: (given_dv, flags[1] > 0.5), own)
     dv, taken = jax.lax.stop_gradient((dv, taken))
+    # The update x1 = x0 + h (v0 + θ Δv), v1 = v0 + Δv, where taken (else the state is kept).
+    c_x1, c_kept_x = jnp.where(taken, c_x1, 0.0), jnp.where(taken, 0.0, c_x1)
+    c_v1, c_kept_v = jnp.where(taken, c_v1, 0.0), jnp.where(taken, 0.0, c_v1)
+    c_dv = theta * h * c_x1 + c_v1
+    c_h = jnp.sum(c_x1 * (v0 + theta * dv))
+    # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
+    # pass has no result to report it in). It starts from the λ of the step after this one.
+    lam, _ = solve(c_dv * mask, throw=True, guess=later * mask)
 
-    def step(arrays, t0, t1, x0, v0, m, guess):
-        h = t1 - t0
-        dv_s, guess_out = _linearised_solve(solver, static, arrays, x0, v0, m, mask, h, t0 + theta * h, guess, dv)
-        x1, v1 = x0 + h * (v0 + theta * dv_s), v0 + dv_s
-        return jnp.where(taken, x1, x0), jnp.where(taken, v1, v0), guess_out
+    def residual(f0, lin, v0, m, h):
+        a, b = theta * h, (theta * h) ** 2
+        r = h * f0 - lin.stiffness_mv(theta * h * h * v0 + b * dv) - a * lin.damping_mv(dv) - m[:, None] * dv
+        return r * mask
 
+    _, residual_pullback = jax.vjp(residual, f0, lin, v0, m, h)
+    c_f0, c_lin, c_v0_r, c_m_r, c_h_r = residual_pullback(lam)
+    c_arrays, c_x0_s, c_v0_s, c_m_s, c_t = state_pullback((c_f0, c_lin))
+    c_h = c_h + c_h_r  # (t = t0 + θ h, h = t1 - t0)
+    c_t0, c_t1 = (1 - theta) * c_t - c_h, theta * c_t + c_h
+    c_x0 = c_kept_x + c_x1 + c_x0_s
+    c_v0 = c_kept_v + c_v1 + h * c_x1 + c_v0_r + c_v0_s
     zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
-    _, pullback = jax.vjp(step, arrays, t0, t1, x0, v0, m, zeros((later, given_coarse)))
-    c_arrays, c_t0, c_t1, c_x0, c_v0, c_m, (lam, handed) = pullback((c_x1, c_v1, (later, given_coarse)))
-    return (c_arrays, c_t0, c_t1, c_x0, c_v0, c_m, zeros(mask), zeros(budget),
+    return (c_arrays, c_t0, c_t1, c_x0, c_v0, c_m_r + c_m_s, zeros(mask), zeros(budget),
             (channel[0], lam, channel[2], handed))
 
 
@@ -514,49 +539,6 @@ def _one_step_jit(solver, field, t0, t1, y0, args, solver_state):
     x1, v1, failed, gained, budget, channel = _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask,
                                                         solver_state[:3], solver_state[3])
     return (x1, v1), _step_result(failed, gained), (*budget, channel)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _linearised_solve(solver, static, arrays, x0, v0, m, mask, h, t, guess, dv):
-    """`(Δv, zeros)`: the linearised step's Δv, given (`dv`, the forward pass's) as its value,
-    with the implicit function theorem's rule for the vector field `eqx.combine(arrays,
-    static)`: the transposed solve starts from the cotangent of the zeros (`guess`'s
-    cotangent is its λ; the warm starts, above)."""
-    del solver, static, arrays, x0, v0, m, mask, h, t
-    return dv, jax.tree.map(jnp.zeros_like, guess)
-
-
-def _linearised_solve_fwd(solver, static, arrays, x0, v0, m, mask, h, t, guess, dv):
-    state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
-    (f0, lin), pullback = jax.vjp(state, arrays, x0, v0, m, t)
-    return (dv, jax.tree.map(jnp.zeros_like, guess)), (pullback, f0, lin, dv, v0, m, mask, h)
-
-
-def _linearised_solve_bwd(solver, static, residuals, cotangents):
-    pullback, f0, lin, dv, v0, m, mask, h = residuals
-    c_dv, (later, given) = cotangents  # (the λ of the step after this one, the warm start; its coarse factor)
-    theta = solver.theta
-    # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
-    # pass has no result to report it in). Its preconditioner is the reverse pass's
-    # (`MIN_TWO_LEVEL_REVERSE`, `_reverse_coarse`).
-    diagonal = _diagonal(lin, m[:, None], mask, theta * h, (theta * h) ** 2, v0)
-    coarse, handed = solver._reverse_coarse(lin, m, mask, h, v0.shape[1], given)
-    solve = solver._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
-    lam, _ = solve(c_dv * mask, throw=True, guess=later * mask)
-
-    def residual(f0, lin, v0, m, h):
-        alpha, beta = theta * h, (theta * h) ** 2
-        b = h * f0 - lin.stiffness_mv(theta * h * h * v0 + beta * dv) - alpha * lin.damping_mv(dv) - m[:, None] * dv
-        return b * mask
-
-    _, residual_pullback = jax.vjp(residual, f0, lin, v0, m, h)
-    c_f0, c_lin, c_v0, c_m, c_h = residual_pullback(lam)
-    c_arrays, c_x0, c_v0_state, c_m_state, c_t = pullback((c_f0, c_lin))
-    return (c_arrays, c_x0, c_v0 + c_v0_state, c_m + c_m_state, jnp.zeros_like(mask), c_h, c_t, (lam, handed),
-            jnp.zeros_like(dv))
-
-
-_linearised_solve.defvjp(_linearised_solve_fwd, _linearised_solve_bwd)
 
 
 def _step_result(cg_failed, gained) -> diffrax.RESULTS:
