@@ -62,6 +62,12 @@ COARSE_GROUPS = 64
 COARSE_MODES = 108
 
 
+def _slope(size: int) -> np.ndarray:
+    """A linear mode's values at the places of a block of `size` nodes along its axis,
+    `(r - (size - 1)/2) / size` (within ±1/2)."""
+    return (np.arange(size) - (size - 1) / 2) / size
+
+
 class Aggregation:
     r"""The blocks of a C-ordered grid of `shape`: `ceil(n_k / g)` nodes along axis `k`, with
     `g = round(COARSE_GROUPS^(1/len(shape)))` blocks along each axis (fewer on a short axis).
@@ -91,7 +97,7 @@ class Aggregation:
         places = np.meshgrid(*[np.arange(s) for s in self.sizes], indexing="ij")
         values = [np.ones(self.sizes)]
         if self.linear:
-            values += [(r - (s - 1) / 2) / s for r, s in zip(places, self.sizes)]
+            values += [_slope(s)[r] for r, s in zip(places, self.sizes)]
         return np.stack(values, axis=-1)
 
     def node_modes(self) -> np.ndarray:
@@ -141,15 +147,12 @@ class Aggregation:
         places = tuple(1 + 2 * k for k in range(D))
         if not self.linear:
             return g.sum(axis=places).reshape(self.n_groups, *a.shape[1:])
-        # Each linear mode varies along one axis: its sum is the sum over the other places
-        # (shared by all modes) weighted along that axis.
+        # Each linear mode varies along one axis: its sum is the sum over the other places,
+        # `within[k]` (c_0, ..., s_k, ..., c_{D-1}, ...), weighted along that axis.
         within = [g.sum(axis=tuple(p for p in places if p != 1 + 2 * k)) for k in range(D)]
-        modes = self.modes()
         out = [within[0].sum(axis=1)]
-        for k in range(D):
-            xi = modes[(0,) * k + (slice(None),) + (0,) * (D - k - 1) + (1 + k,)]  # (s_k,)
-            out.append(jnp.tensordot(within[k], jnp.asarray(xi, a.dtype), axes=([1 + k], [0])))
-        # (each of `within[k]` is (c_0, ..., s_k, ..., c_{D-1}, ...): the block axes and axis k's places)
+        for k, size in enumerate(self.sizes):
+            out.append(jnp.tensordot(within[k], jnp.asarray(_slope(size), a.dtype), axes=([1 + k], [0])))
         out = jnp.stack(out, axis=D)
         return out.reshape(self.n_groups * self.n_modes, *a.shape[1:])
 

@@ -297,13 +297,18 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
 
         return solve
 
+    def _step_rhs(self, f0, lin, v0, mask, h):
+        """The linearised step's right-hand side $h f_n - \theta h^2 \tilde K v_n$ (N·s) on the
+        free particles."""
+        return (h * f0 - self.theta * h * h * lin.stiffness_mv(v0)) * mask
+
     def _first_solve(self, f0, lin, diagonal, v0, m, mask, h):
-        """Baraff–Witkin's linearised step: `(Δv, failed, solve, coarse)`, with the `solve` of
-        its matrix (`_solver_of`) and its coarse correction, for more solves with them."""
+        """Baraff–Witkin's linearised step: `(Δv, failed, solve)`, with the `solve` of its
+        matrix (`_solver_of`), for more solves with it."""
         coarse = self._coarse(lin, m, mask, h, v0.shape[1])
         solve = self._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
-        dv, failed = solve((h * f0 - self.theta * h * h * lin.stiffness_mv(v0)) * mask)
-        return dv, failed, solve, coarse
+        dv, failed = solve(self._step_rhs(f0, lin, v0, mask, h))
+        return dv, failed, solve
 
     def _residual(self, field, dv, x0, v0, m, mask, mass, h, t):
         """The θ-method's residual `M Δv - h f(x_θ, v_θ)` (N·s) `(N, d)` at `dv`."""
@@ -324,7 +329,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         """`(Δv, cg_failed, diverged)`: Baraff–Witkin's linearised step, then simplified-Newton
         corrections with the same matrix; `diverged` where the class checks its corrections
         (`checks_corrections`) and the last left a larger residual than the linearised step's."""
-        dv, failed, solve, _ = self._first_solve(f0, lin, diagonal, v0, m, mask, h)
+        dv, failed, solve = self._first_solve(f0, lin, diagonal, v0, m, mask, h)
         iterations = self.default_iterations if self.iterations is None else self.iterations
         size = lambda r: optx.rms_norm(mask * r / diagonal)  # in m/s of Δv (Jacobi-scaled)
         first = None
@@ -420,7 +425,9 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 # again would cost a forward solve a step. So the whole step is one rule (`_one_step`), whose
 # forward pass saves its inputs alone: in the rerun nothing of its forward solve is used, and
 # the compiler drops it. Its reverse pass gets the step's Δv and whether it was taken through a
-# channel in the solver's state, `(Δv, λ, flags)` `((N, d), (N, d), (2,))`:
+# channel in the solver's state, `(Δv, λ, flags, coarse)` `((N, d), (N, d), (2,), ...)`, the
+# last the reverse pass's coarse factor and its `(ok, age)` (`_reverse_coarse`; `None` without
+# one):
 #
 # - forward, each step writes its Δv and `flags = (1, taken)` into the channel it returns,
 #   which the next step receives;
@@ -435,7 +442,8 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 # steps' λ differ little (A changes little over a step, and the cotangent of Δv is that of the
 # state, smooth in time), and a transposed solve from zero takes several times the forward
 # solve's iterations on a loss's smooth cotangent; each step's starts from the λ of the step
-# after it, which the reverse pass has just solved. The channel's values enter nothing else
+# after it, which the reverse pass has just solved; the coarse factor travels back the same way.
+# The channel's values enter nothing else
 # (they are `init`'s constants, under `stop_gradient`, and each step's outputs), so no gradient
 # sees them: Δv and the flags are the values the forward pass computed, and a guess changes
 # where conjugate gradients start, not the solution they converge to (within their tolerances).
@@ -453,7 +461,7 @@ def _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget):
     h = t1 - t0
     f0, lin = _forces_and_linearisation(field, x0, v0, m, mask, t0 + theta * h)
     diagonal = _diagonal(lin, m[:, None], mask, theta * h, (theta * h) ** 2, v0)
-    dv, failed, _, _ = solver._first_solve(f0, lin, diagonal, v0, m, mask, h)
+    dv, failed, _ = solver._first_solve(f0, lin, diagonal, v0, m, mask, h)
     x1, v1 = x0 + h * (v0 + theta * dv), v0 + dv
     gained, budget = solver._budget(field, t0, t1, (x0, v0), (x1, v1), (m, mask[:, 0]), budget, ~failed)
     taken = ~failed & ~gained
@@ -492,7 +500,7 @@ def _one_step_bwd(solver, static, residuals, cotangents):
     solve = solver._solver_of(lin, diagonal, coarse, mask, mass, h)
 
     def own():  # the step's own Δv and outcome, where no later step handed them back
-        dv, failed = solve((h * f0 - theta * h * h * lin.stiffness_mv(v0)) * mask)
+        dv, failed = solve(solver._step_rhs(f0, lin, v0, mask, h))
         y1 = (x0 + h * (v0 + theta * dv), v0 + dv)
         gained, _ = solver._budget(eqx.combine(arrays, static), t0, t1, (x0, v0), y1, (m, mask[:, 0]), budget, ~failed)
         return dv, ~failed & ~gained
