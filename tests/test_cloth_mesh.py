@@ -148,6 +148,7 @@ def test_the_implicit_midpoint_rule_keeps_an_undamped_cloths_energy_to_second_or
     p, system = jp.scenes.cloth_mesh(5, 5, size=0.4, stretch=200.0, shear=20.0, bend=1e-3, stretch_damping=0.0,
                                      shear_damping=0.0, pinned=[0, 4])
 
+    @jax.jit  # (one program, not one per operation)
     def energy(x, v):
         return 0.5 * jnp.sum(p.m[:, None] * v**2) + sum(f.potential_energy(x, p.m, 0.0) for f in system.forces)
 
@@ -197,7 +198,7 @@ def test_backward_euler_is_first_order_with_the_projection_active(x64):
     x[:, 2] += 0.01 * np.sin(np.pi * x[:, 0] / 0.34) * np.sin(np.pi * x[:, 1] / 0.34)
     p = jp.Particles(jnp.asarray(x), p.v, p.m, p.pinned)
     warp = system.forces[1]
-    blocks = jax.vmap(jax.hessian(lambda xs, fn: 0.5 * fn(xs) ** 2), in_axes=(0, 0))(
+    blocks = jax.jit(jax.vmap(jax.hessian(lambda xs, fn: 0.5 * fn(xs) ** 2), in_axes=(0, 0)))(
         jnp.asarray(x)[warp.indices], warp.fn)
     assert np.min(np.linalg.eigvalsh(np.asarray(blocks).reshape(-1, 9, 9))) < 0  # the projection is active
     ts = jnp.array([0.3])

@@ -177,9 +177,11 @@ def test_linearisation_reverse_rules_equal_forward_derivatives_of_the_plain_bloc
     assert reverse(build(theta)).reverse_mode and not plain(build(theta)).reverse_mode
     assert not build(theta).prepare(jp.ImplicitEuler(newton=True), diffrax.RecursiveCheckpointAdjoint()).reverse_mode
     fast, slow = products(reverse), products(plain)
-    np.testing.assert_allclose(fast(theta, x, v), slow(theta, x, v), rtol=1e-14, atol=1e-14)
-    got = jax.jit(jax.jacrev(fast, argnums=(0, 1, 2)))(theta, x, v)
-    expected = jax.jit(jax.jacfwd(slow, argnums=(0, 1, 2)))(theta, x, v)
+    # (Values and derivatives in one program each, not one program per operation.)
+    with_jacobian = lambda f, jac: jax.jit(lambda *a: (f(*a), jac(f, argnums=(0, 1, 2))(*a)))
+    fast_value, got = with_jacobian(fast, jax.jacrev)(theta, x, v)
+    slow_value, expected = with_jacobian(slow, jax.jacfwd)(theta, x, v)
+    np.testing.assert_allclose(fast_value, slow_value, rtol=1e-14, atol=1e-14)
     # (The blocks of springs do not depend on v: their damping block is k_d û ûᵀ.)
     assert all(np.abs(np.asarray(b)).max() > 0 for b in (expected if kind == "anisotropic" else expected[:2]))
     for a, b in zip(got, expected):

@@ -87,7 +87,7 @@ def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness
     q, s = jp.scenes.cloth_mesh(5, 5, size=0.4)  # spacing 0.1 m: 0.071 m to the nearest non-adjacent edge
     flat, ftri = np.asarray(q.x, np.float64), np.asarray(s.forces[1].indices)
     rest = jp.SelfCollision(ftri, jp.self_collision_neighbors(flat, ftri, 0.05), 0.05, k)
-    assert float(rest.potential_energy(jnp.asarray(flat), None, 0.0)) == 0.0
+    assert float(jax.jit(lambda y: rest.potential_energy(y, None, 0.0))(jnp.asarray(flat))) == 0.0
 
 
 # (Jitted: one program for the brute-force loops, not one per operation.)
@@ -233,7 +233,7 @@ def test_cloth_mesh_checks_its_thickness_against_the_rest_shape():
     # the diagonal edge of a neighbouring cell, 0.2 / sqrt(2) = 0.141 m apart.
     p, system = jp.scenes.cloth_mesh(6, 6, size=1.0, thickness=0.1, self_collision=50.0)
     assert isinstance(system.forces[-1], jp.SelfCollision)
-    assert float(system.forces[-1].potential_energy(p.x, p.m, 0.0)) == 0.0
+    assert float(jax.jit(lambda x: system.forces[-1].potential_energy(x, p.m, 0.0))(p.x)) == 0.0  # (one program)
     with pytest.raises(ValueError, match="thickness.*0.141"):
         jp.scenes.cloth_mesh(6, 6, size=1.0, thickness=0.15, self_collision=50.0)
     with pytest.raises(ValueError, match="thickness"):

@@ -453,6 +453,11 @@ def _forces_and_linearisation(field, x0, v0, m, mask, t):
     return field.total_force(x0, v0, m, mask[:, 0], t), field.linearise(x0, v0, m, t)
 
 
+# The rule's forward and reverse passes are each a compiled-program boundary, as `_step` is:
+# diffrax's and equinox's loops trace the rule several times (its primal, its forward pass under
+# `jvp`, its reverse pass while finding which cotangents are zeros, then for the loop); jitted,
+# each is traced once for all of them. XLA inlines them, so the program it runs is the same.
+@eqx.filter_jit
 def _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget):
     """`(x1, v1, Δv, failed, gained, budget)`: the linearised step from `(x0, v0)`, taken
     (`x1, v1`) unless its solve `failed` or it `gained` energy beyond the budget."""
@@ -485,6 +490,11 @@ def _one_step_fwd(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, chann
 
 
 def _one_step_bwd(solver, static, residuals, cotangents):
+    return _one_step_reverse(solver, static, residuals, cotangents)
+
+
+@eqx.filter_jit
+def _one_step_reverse(solver, static, residuals, cotangents):
     arrays, t0, t1, x0, v0, m, mask, budget, channel = residuals
     c_x1, c_v1, _, _, _, (given_dv, later, flags, given_coarse) = cotangents
     theta = solver.theta
