@@ -461,16 +461,17 @@ def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged
                           for two_level in (True, None))
     assert "cholesky" in str(reverse_only.jaxpr)
     assert "cholesky" not in str(jax.make_jaxpr(run, static_argnums=1)(k, None))
-    both = both.lower().compile()
+    both, reverse_only = both.lower().compile(), reverse_only.lower().compile()
     (_, x), grad = both(k, 1.0)
-    np.testing.assert_allclose(x, jax.jit(run, static_argnums=1)(k, False), atol=1e-9)
+    (_, x_jacobi), grad_reverse_only = reverse_only(k, 1.0)  # (its forward steps: Jacobi's alone)
+    np.testing.assert_allclose(x, x_jacobi, atol=1e-9)
     # The gradient is linear in the loss through the two-level transposed solves too.
     tiny = 1e-20
     np.testing.assert_allclose(both(k, tiny)[1] / tiny, grad, rtol=1e-6)
     value = lambda k: both(k, 1.0)[0][0]
     fd = (-value(k + 2 * e) + 8 * value(k + e) - 8 * value(k - e) + value(k - 2 * e)) / (12 * e)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
-    np.testing.assert_allclose(reverse_only.lower().compile()(k, 1.0)[1], grad, rtol=1e-9)
+    np.testing.assert_allclose(grad_reverse_only, grad, rtol=1e-9)
 
 
 def test_pinned_particles_stay_exactly_put_and_coincident_particles_stay_finite():
