@@ -333,23 +333,24 @@ def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver
     v0s = jnp.array([[0.3, 0.2, 0.1], [-0.2, 0.0, 0.3]])
     base = (jnp.array(500.0), jnp.array(2.0), jnp.array(0.4))
     tiny = 1e-20
-    grads_of = jax.jit(jax.vmap(jax.grad(lambda k, c, m, v0, s: s * _loss((k, c, m, v0), solver, problem), argnums=(0, 1, 2, 3)),
-                                in_axes=(None, None, None, 0, None)))
-    grads = grads_of(*base, v0s, 1.0)
-    for scaled, exact in zip(grads_of(*base, v0s, tiny), grads):
+    values_and_grads = jax.jit(jax.vmap(
+        jax.value_and_grad(lambda k, c, m, v0, s: s * _loss((k, c, m, v0), solver, problem), argnums=(0, 1, 2, 3)),
+        in_axes=(None, None, None, 0, None)))
+    _, grads = values_and_grads(*base, v0s, 1.0)
+    for scaled, exact in zip(values_and_grads(*base, v0s, tiny)[1], grads):
         np.testing.assert_allclose(scaled / tiny, exact, rtol=1e-6)
-    for b, v0 in enumerate(v0s):
-        params = (*base, v0)
-        f = lambda params: float(_loss(params, solver, problem))
 
-        def difference(i, e):  # the fourth-order central difference along parameter i
-            at = lambda s: f(tuple(params[j] + s * e if j == i else params[j] for j in range(4)))
-            return (-at(2) + 8 * at(1) - 8 * at(-1) + at(-2)) / 12
+    def difference(i, e):  # the fourth-order central difference along parameter i, for both v0s
+        def at(s):  # (the values of the gradient's own program)
+            args = [*base, v0s]
+            args[i] = args[i] + s * e
+            return np.asarray(values_and_grads(*args, 1.0)[0])
+        return (-at(2) + 8 * at(1) - 8 * at(-1) + at(-2)) / 12
 
-        for i, (name, e) in enumerate((("stiffness", 5.0), ("damping", 2e-2), ("mass", 4e-3))):
-            np.testing.assert_allclose(grads[i][b], difference(i, e) / e, rtol=1e-6, err_msg=name)
-        for a in range(3):
-            np.testing.assert_allclose(grads[3][b][a], difference(3, 1e-3 * jnp.eye(3)[a]) / 1e-3, rtol=1e-6, atol=1e-10)
+    for i, (name, e) in enumerate((("stiffness", 5.0), ("damping", 2e-2), ("mass", 4e-3))):
+        np.testing.assert_allclose(grads[i], difference(i, e) / e, rtol=1e-6, err_msg=name)
+    for a in range(3):
+        np.testing.assert_allclose(grads[3][:, a], difference(3, 1e-3 * jnp.eye(3)[a]) / 1e-3, rtol=1e-6, atol=1e-10)
     forward_of = jax.jit(lambda k, dk: jax.jvp(lambda k: _loss((k, *base[1:], v0s[0]), solver, problem, diffrax.ForwardMode()),
                                                (k,), (dk,))[1])
     np.testing.assert_allclose(forward_of(base[0], 1.0), grads[0][0], rtol=1e-8)
