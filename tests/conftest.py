@@ -14,6 +14,10 @@ import pytest
 # level and eager evaluation agree to 1e-7.
 # XLA:CPU's elemental emitters compile these many small programs faster than its fusion emitters
 # (the same operations, differently generated loops; the suite takes about a third less time).
+# LLVM's optimisation level 1 (`--xla_backend_optimization_level=1`) would compile the large
+# gradient programs about a sixth faster, but float32 results then differ in their last bits
+# (the conjugate-gradient tests at the rounding floor, `tests/test_cg.py`, fail): the tests
+# compile at XLA's default level, as users' programs do.
 # XLA reads the flag when the backend starts, which is after this file is imported.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
