@@ -8,6 +8,7 @@ absolute `atol` far above them they stop at once with the answer 0, and the grad
 silently lost. `Relative` scales every right-hand side it is given, those included.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -30,9 +31,7 @@ class Relative(lx.AbstractLinearSolver):
         return self.solver.init(operator, options)
 
     def compute(self, state, vector, options):
-        scale = largest_entry(vector)
-        y, result, stats = self.solver.compute(state, jax.tree.map(lambda b: b / scale, vector), options)
-        return jax.tree.map(lambda a: a * scale, y), result, stats
+        return _compute(self.solver, state, vector, options)
 
     def transpose(self, state, options):
         return self.solver.transpose(state, options)
@@ -42,3 +41,12 @@ class Relative(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return self.solver.assume_full_rank()
+
+
+# A compiled-program boundary (as `jaxparticles._cg`'s): lineax traces `compute` at every bind of
+# its solve; jitted, one trace serves every bind with the same operator and shapes.
+@eqx.filter_jit
+def _compute(solver, state, vector, options):
+    scale = largest_entry(vector)
+    y, result, stats = solver.compute(state, jax.tree.map(lambda b: b / scale, vector), options)
+    return jax.tree.map(lambda a: a * scale, y), result, stats
