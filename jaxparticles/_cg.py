@@ -119,10 +119,12 @@ class ConjugateGradient(lx.AbstractLinearSolver):
             raise ValueError("ConjugateGradient: the operator must be tagged positive semi-definite")
         return lx.linearise(operator)
 
+    # A compiled-program boundary: lineax traces a solver's `compute` at every bind of its solve
+    # (for its abstract evaluation too, under each transformation of it); jitted, one trace
+    # serves every bind with the same operator and shapes. XLA inlines it, so the program is the
+    # same.
+    @eqx.filter_jit
     def compute(self, state, vector, options):
-        return _compute(self, state, vector, options)
-
-    def _compute(self, state, vector, options):
         operator = state
         preconditioner = options.get("preconditioner", lx.IdentityLinearOperator(operator.in_structure()))
         if not lx.is_positive_semidefinite(preconditioner):
@@ -229,11 +231,3 @@ class ConjugateGradient(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return True
-
-
-# A compiled-program boundary: lineax traces a solver's `compute` at every bind of its solve
-# (for its abstract evaluation too, under each transformation of it); jitted, one trace serves
-# every bind with the same operator and shapes. XLA inlines it, so the program is the same.
-@eqx.filter_jit
-def _compute(solver, state, vector, options):
-    return solver._compute(state, vector, options)

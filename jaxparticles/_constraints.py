@@ -383,6 +383,11 @@ class ConstraintSet(eqx.Module):
         lam, lin = self._multipliers(x, v, f, w)
         return lin.JT(lam)
 
+    # `project` and `contact_impulse` are compiled-program boundaries, as the implicit steps
+    # are: diffrax traces a step several times (to find which parts of its state are traced,
+    # then in its loop), and under `grad` again; jitted, each is traced once for all of them.
+    # XLA inlines them, so the program is the same.
+    @eqx.filter_jit
     def project(self, x, v, w, iterations: int):
         r"""Positions and velocities `(N, d)` moved back onto $C = 0$ and $\dot C = 0$ along the
         mass-weighted normal: `iterations` Gauss–Newton steps
@@ -399,6 +404,7 @@ class ConstraintSet(eqx.Module):
         lin = _linearise(self.constraints, self.solver, x)
         return x, v - correction(lin, x, lin.J(v))
 
+    @eqx.filter_jit
     def contact_impulse(self, x, v, w, normals, active) -> Float[Array, "N d"]:
         r"""Velocities `(N, d)` after the impulses of the hard constraints and of the contacts
         together (Baraff, *Analytical methods for dynamic simulation of non-penetrating rigid

@@ -30,8 +30,11 @@ class Relative(lx.AbstractLinearSolver):
     def init(self, operator, options):
         return self.solver.init(operator, options)
 
+    @eqx.filter_jit  # (a compiled-program boundary, as `ConjugateGradient.compute` is)
     def compute(self, state, vector, options):
-        return _compute(self.solver, state, vector, options)
+        scale = largest_entry(vector)
+        y, result, stats = self.solver.compute(state, jax.tree.map(lambda b: b / scale, vector), options)
+        return jax.tree.map(lambda a: a * scale, y), result, stats
 
     def transpose(self, state, options):
         return self.solver.transpose(state, options)
@@ -41,12 +44,3 @@ class Relative(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return self.solver.assume_full_rank()
-
-
-# A compiled-program boundary (as `jaxparticles._cg`'s): lineax traces `compute` at every bind of
-# its solve; jitted, one trace serves every bind with the same operator and shapes.
-@eqx.filter_jit
-def _compute(solver, state, vector, options):
-    scale = largest_entry(vector)
-    y, result, stats = solver.compute(state, jax.tree.map(lambda b: b / scale, vector), options)
-    return jax.tree.map(lambda a: a * scale, y), result, stats

@@ -79,7 +79,7 @@ class HardContactEuler(AbstractPartitionedSolver):
         if constraints is not None and self.colliders:  # (without colliders there is no impulse)
             normals = jnp.stack([jax.vmap(c.normal)(x1) for c in self.colliders])
             w = inverse_masses(args[0], args[1], x1.dtype)
-            v1 = _contact_impulse(constraints, x1, v1, w, normals, jnp.stack(touching))
+            v1 = constraints.contact_impulse(x1, v1, w, normals, jnp.stack(touching))
         y1 = (x1, v1)
         return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
 
@@ -114,10 +114,3 @@ class HardContactEuler(AbstractPartitionedSolver):
 
 
 HardContactEuler.__init__.__doc__ = None
-
-
-# A compiled-program boundary (see `jaxparticles._solver.projected._project`): traced once
-# however often diffrax traces the step.
-@eqx.filter_jit
-def _contact_impulse(constraints, x, v, w, normals, touching):
-    return constraints.contact_impulse(x, v, w, normals, touching)

@@ -489,12 +489,8 @@ def _one_step_fwd(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, chann
     return out, (arrays, t0, t1, x0, v0, m, mask, budget, channel)
 
 
-def _one_step_bwd(solver, static, residuals, cotangents):
-    return _one_step_reverse(solver, static, residuals, cotangents)
-
-
 @eqx.filter_jit
-def _one_step_reverse(solver, static, residuals, cotangents):
+def _one_step_bwd(solver, static, residuals, cotangents):
     arrays, t0, t1, x0, v0, m, mask, budget, channel = residuals
     c_x1, c_v1, _, _, _, (given_dv, later, flags, given_coarse) = cotangents
     theta = solver.theta

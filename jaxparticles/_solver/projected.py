@@ -61,16 +61,8 @@ class ProjectedSolver(AbstractPartitionedSolver):
         if constraints is not None:
             x1, v1 = y1
             m, free = args
-            y1 = _project(constraints, x1, v1, inverse_masses(m, free, x1.dtype), self.iterations)
+            y1 = constraints.project(x1, v1, inverse_masses(m, free, x1.dtype), self.iterations)
         return y1, error, dict(y0=y0, y1=y1), solver_state, result
 
     def func(self, terms, t0, y0, args):
         return self.solver.func(terms, t0, y0, args)
-
-
-# A compiled-program boundary, as the implicit solvers' steps are: diffrax traces a step several
-# times (to find which parts of its state are traced, then in its loop), and under `grad` again;
-# the jitted projection is traced once for all of them. XLA inlines it.
-@eqx.filter_jit
-def _project(constraints, x, v, w, iterations):
-    return constraints.project(x, v, w, iterations)
