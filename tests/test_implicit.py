@@ -552,3 +552,8 @@ def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_sett
     for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5), dict(two_level="yes")):
         with pytest.raises(ValueError, match=next(iter(bad))):
             jp.ImplicitEuler(**bad)
+    # The two-level preconditioner asked for where no grid interaction lays out the particles
+    # (the rope's `Springs`) is refused at set-up, not replaced by Jacobi's alone.
+    for method in (jp.ImplicitEuler, jp.ImplicitMidpoint):
+        with pytest.raises(ValueError, match="two_level=True: the two-level preconditioner coarsens"):
+            jp.simulate(system, p, t1=0.02, dt=0.01, solver=method(two_level=True))

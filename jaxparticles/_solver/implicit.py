@@ -139,6 +139,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         field = field_of(terms, self)
         x0, v0 = y0
         m, free = args
+        self._check_two_level(field, x0, v0, m, t0)
         u0 = field.potential_energy(x0, m, t0)
         k0 = _kinetic(v0, m, free)
         zero = jnp.zeros((), x0.dtype)
@@ -199,6 +200,19 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     def _uses_two_level(self, n_particles, reverse=False):
         least = MIN_TWO_LEVEL_REVERSE if reverse else MIN_TWO_LEVEL
         return self.two_level if self.two_level is not None else n_particles >= least
+
+    def _check_two_level(self, field, x0, v0, m, t0):
+        """`two_level=True` asks for the coarse correction on every solve: refused at set-up
+        where no grid interaction lays out every particle (the solves would take Jacobi's
+        preconditioner alone)."""
+        if self.two_level is not True:
+            return
+        shape = jax.eval_shape(lambda: field.linearise(x0, v0, m, t0)).grid_shape()
+        if shape is None or int(np.prod(shape)) != m.shape[0]:
+            raise ValueError(
+                f"{type(self).__name__}.two_level=True: the two-level preconditioner coarsens the blocks of a grid "
+                f"interaction that lays out every particle (jaxparticles.GridSprings, e.g. layout='grid'), and "
+                f"this system of {m.shape[0]} particles has none; use two_level=None or False (Jacobi's alone)")
 
     def _coarse(self, lin, m, mask, h, d):
         """The forward solves' coarse correction (constant modes per block), or `None`
@@ -592,7 +606,8 @@ class ImplicitEuler(AbstractImplicitSolver):
         (`diffrax.RESULTS.nonlinear_divergence`).
     - `two_level`: the two-level preconditioner (a coarse correction on blocks of the grid, see
         `jaxparticles._preconditioner`) for systems whose particles a grid interaction lays
-        out: `True` always, `False` never (Jacobi's alone), `None` (default) from 2048
+        out: `True` always (a system without one is refused at set-up with a `ValueError`),
+        `False` never (Jacobi's alone), `None` (default) from 2048
         particles on, where it pays for its set-up each step, and in the transposed solves of
         a reverse pass (one solve a step) from 1024 on.
     - `newton`: iterate to the exact implicit step (Newton's method with a backtracking line
