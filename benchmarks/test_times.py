@@ -11,6 +11,9 @@ The times are per test, summed over both workers (worker-seconds); with `-n 2` t
 time is about half their total. What is not tracing, lowering or compilation is running
 compiled programs and Python. JAX reports a nested program's tracing inside its caller's, so
 the tracing column may count some time twice.
+
+Each compilation's time is recorded too (`programs`: the program's name and its seconds), and
+summarised by size: how many programs compiled in under 0.05 s, 0.05-0.2 s, ..., and their total.
 """
 
 import argparse
@@ -44,6 +47,13 @@ def main(argv=None):
     for name, rs in sorted(by_file.items(), key=lambda kv: -total(kv[1], "wall")):
         print(f"{name:<40} {len(rs):>5} " + " ".join(f"{total(rs, k):>11.1f}" for k in COLUMNS)
               + f" {total(rs, 'compiles'):>9}")
+    programs = [seconds for r in rows for _, seconds in r.get("programs", [])]
+    if programs:
+        print(f"\n{'compilations taking (s)':<26} {'programs':>9} {'total (s)':>10} {'share':>6}")
+        bounds = (0.0, 0.05, 0.2, 1.0, 5.0, 20.0, float("inf"))
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            inside = [t for t in programs if lo <= t < hi]
+            print(f"{f'{lo:g} - {hi:g}':<26} {len(inside):>9} {sum(inside):>10.1f} {100 * sum(inside) / sum(programs):>5.0f} %")
     print(f"\nslowest {args.slowest} tests: " + " ".join(f"{k + ' (s)':>11}" for k in COLUMNS) + f" {'compiles':>9}")
     for r in sorted(rows, key=lambda r: -r["wall"])[: args.slowest]:
         print(" ".join(f"{r[k]:>11.1f}" for k in COLUMNS) + f" {r['compiles']:>9}  {r['test']}")

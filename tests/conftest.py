@@ -46,22 +46,26 @@ if _TIMES_DIR:
         "/jax/core/compile/backend_compile_duration": "compile",
     }
 
+    _programs = []  # (name, compile seconds) of every compilation
+
     def _on_duration(event, duration, **kwargs):
         key = _names.get(event)
         if key is not None:
             _events[key] += duration
             if key == "compile":
                 _events["compiles"] += 1
+                _programs.append((kwargs.get("fun_name", "?"), round(duration, 4)))
 
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(item, nextitem):
         before = dict(_events)
+        _programs.clear()
         start = time.perf_counter()
         yield
         row = {k: _events[k] - before[k] for k in _events}
-        row.update(test=item.nodeid, wall=time.perf_counter() - start)
+        row.update(test=item.nodeid, wall=time.perf_counter() - start, programs=list(_programs))
         worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         pathlib.Path(_TIMES_DIR).mkdir(parents=True, exist_ok=True)
         with open(pathlib.Path(_TIMES_DIR) / f"{worker}.jsonl", "a") as f:
