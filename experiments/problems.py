@@ -14,7 +14,8 @@ from jaxparticles._forces.self_collision import point_triangle_distance
 
 _NEWTON = dict(root_finder=optx.Newton(rtol=1e-13, atol=1e-13))
 # jaxparticles' implicit steps with their linear (and Newton) solves far below the errors measured.
-_TIGHT = dict(rtol=1e-13, atol=1e-13, max_cg_steps=2000, newton_rtol=1e-11, newton_atol=1e-12)
+_TIGHT = dict(rtol=1e-13, atol=1e-13, max_cg_steps=2000)
+_NEWTON_TIGHT = dict(newton=True, newton_rtol=1e-11, newton_atol=1e-12, **_TIGHT)
 
 # name, solver, theoretical order, coarsest dt: the convergence problem's fixed-step solvers.
 CONVERGENCE_SOLVERS = [
@@ -27,7 +28,7 @@ CONVERGENCE_SOLVERS = [
     ("diffrax.Ralston", diffrax.Ralston(), 2, 1 / 100),
     ("jp.VelocityVerlet", jp.VelocityVerlet(), 2, 1 / 100),
     ("jp.ImplicitMidpoint", jp.ImplicitMidpoint(**_TIGHT), 2, 1 / 100),
-    ("jp.ImplicitMidpoint(newton=True)", jp.ImplicitMidpoint(newton=True, **_TIGHT), 2, 1 / 100),
+    ("jp.ImplicitMidpoint(newton=True)", jp.ImplicitMidpoint(**_NEWTON_TIGHT), 2, 1 / 100),
     ("diffrax.Bosh3", diffrax.Bosh3(), 3, 1 / 50),
     ("diffrax.Kvaerno3", diffrax.Kvaerno3(**_NEWTON), 3, 1 / 50),
     ("diffrax.Kvaerno4", diffrax.Kvaerno4(**_NEWTON), 4, 1 / 25),

@@ -16,7 +16,8 @@ from jaxparticles._hessian import psd_part
 from jaxparticles._preconditioner import Aggregation, coarse_matrix
 
 # Tolerances far below what the finite differences resolve.
-TIGHT = dict(rtol=1e-13, atol=1e-13, newton_rtol=1e-10, newton_atol=1e-11, max_cg_steps=2000)
+TIGHT = dict(rtol=1e-13, atol=1e-13, max_cg_steps=2000)
+NEWTON_TIGHT = dict(newton=True, newton_rtol=1e-10, newton_atol=1e-11, **TIGHT)
 
 
 class _Anisotropic(jp.AbstractPairInteraction):
@@ -318,7 +319,7 @@ def _loss(params, solver, problem, adjoint=diffrax.RecursiveCheckpointAdjoint())
     return jnp.sum(traj.x[:, :, :2] ** 2) + jnp.sum(traj.x[:, :, 2]) + jnp.sum(traj.v[-1, 3])
 
 
-@pytest.mark.parametrize("solver", [jp.ImplicitEuler(**TIGHT), jp.ImplicitMidpoint(**TIGHT), jp.ImplicitMidpoint(newton=True, **TIGHT)],
+@pytest.mark.parametrize("solver", [jp.ImplicitEuler(**TIGHT), jp.ImplicitMidpoint(**TIGHT), jp.ImplicitMidpoint(**NEWTON_TIGHT)],
                          ids=["euler", "midpoint", "midpoint-newton"])
 def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver):
     # Stiffness, damping, mass and an initial velocity, through linear (and Newton) solves
@@ -549,9 +550,15 @@ def test_diffeqsolve_with_the_prepared_vector_field_equals_simulate_and_bad_sett
     np.testing.assert_allclose(sol.ys[0][-1], traj.x[-1], rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="needs a jaxparticles vector field"):
         diffrax.diffeqsolve(diffrax.ODETerm(lambda t, y, args: y), solver, 0.0, 0.1, 0.01, (p.x, p.v), (p.m, p.free))
-    for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5), dict(two_level="yes")):
+    for bad in (dict(rtol=-1.0), dict(max_cg_steps=0), dict(iterations=0), dict(max_newton_steps=1.5, newton=True),
+                dict(two_level="yes")):
         with pytest.raises(ValueError, match=next(iter(bad))):
             jp.ImplicitEuler(**bad)
+    # Newton's settings without Newton's method would change nothing: refused, each named.
+    for unused in (dict(newton_rtol=1e-10), dict(newton_atol=1e-12), dict(max_newton_steps=4)):
+        with pytest.raises(ValueError, match=f"{next(iter(unused))}: Newton's settings apply with newton=True only"):
+            jp.ImplicitMidpoint(**unused)
+        assert jp.ImplicitMidpoint(newton=True, **unused).newton
     # The two-level preconditioner asked for where no grid interaction lays out the particles
     # (the rope's `Springs`) is refused at set-up, not replaced by Jacobi's alone.
     for method in (jp.ImplicitEuler, jp.ImplicitMidpoint):

@@ -119,6 +119,15 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
                 continue
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{type(self).__name__}.{name}: expected a positive integer, got {value!r}")
+        if not self.newton:
+            # Newton's settings act in Newton's method alone: given without it, they would
+            # change nothing (the steps are the linearised ones).
+            given = [name for name in ("newton_rtol", "newton_atol") if getattr(self, name) is not None]
+            given += ["max_newton_steps"] if self.max_newton_steps != 16 else []
+            if given:
+                raise ValueError(f"{type(self).__name__}.{given[0]}: Newton's settings apply with newton=True only "
+                                 f"(without it each step is the linearised solve); set newton=True or leave "
+                                 f"{', '.join(given)} out")
 
     @property
     def differentiates_field(self) -> bool:
@@ -617,7 +626,8 @@ class ImplicitEuler(AbstractImplicitSolver):
         rounding floor, whichever is larger: 10x the $\Delta v$ error that rounding of the
         forces implies, $10\,h\,\epsilon\,(|x| K_{ii} + |v| D_{ii} + |f_i|)/(M + \theta h D_{ii}
         + \theta^2 h^2 K_{ii})$ as an RMS (it binds in float32 on stiff systems).
-    - `max_newton_steps`: Newton iterations before the step fails. Default 16.
+    - `max_newton_steps`: Newton iterations before the step fails. Default 16. Newton's
+        settings (these three) are refused with a `ValueError` without `newton=True`.
     - `energy_rtol`: the energy check's tolerance (below), relative to the energies' size.
         Default 0.5.
 
