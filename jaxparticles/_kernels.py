@@ -231,10 +231,9 @@ def _node_separations(g, X):
 def _grid_force_plain(g, x, v, t):
     # (`jax.grad` of the slices themselves gives a sum of pads, which XLA:CPU fuses into one
     # slow loop; in-place adds into shifted slices do not.)
-    # Each offset family is evaluated on its own region. Joining the families' pairs into one
-    # array would evaluate the per-pair terms once, in a smaller program, but the join and the
-    # split back into regions break the fusion of each family's slices, gradient and shifted
-    # adds: on a 128 x 128 cloth the forward pass took about 4x as long.
+    # Each offset family is evaluated on its own region, so that XLA fuses the family's slices,
+    # per-pair gradient and shifted adds into one pass over the grid: joining the families'
+    # pairs into one array (a smaller program) would put a copy between them.
     X, V = _to_nodes(g, x), _to_nodes(g, v)
     pairs = zip(_node_separations(g, X), _node_separations(g, V))
     grads = [pair_gradients(g, l, l_dot, t, k) for k, (l, l_dot) in enumerate(pairs)]

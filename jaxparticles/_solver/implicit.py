@@ -77,6 +77,8 @@ MIN_TWO_LEVEL_REVERSE = 1024
 # (`_reverse_coarse`): it is built at the latest of them and reused at the earlier ones, whose
 # step matrices differ little from it.
 REVERSE_COARSE_STEPS = 10
+# Newton iterations a step before it fails (`newton=True`), the default of `max_newton_steps`.
+_MAX_NEWTON_STEPS = 16
 
 
 class AbstractImplicitSolver(AbstractPartitionedSolver):
@@ -103,7 +105,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     newton: bool = False
     newton_rtol: float | None = None
     newton_atol: float | None = None
-    max_newton_steps: int = 16
+    max_newton_steps: int = _MAX_NEWTON_STEPS
     energy_rtol: float = 0.5
 
     def __check_init__(self):
@@ -123,7 +125,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             # Newton's settings act in Newton's method alone: given without it, they would
             # change nothing (the steps are the linearised ones).
             given = [name for name in ("newton_rtol", "newton_atol") if getattr(self, name) is not None]
-            given += ["max_newton_steps"] if self.max_newton_steps != 16 else []
+            given += ["max_newton_steps"] if self.max_newton_steps != _MAX_NEWTON_STEPS else []
             if given:
                 raise ValueError(f"{type(self).__name__}.{given[0]}: Newton's settings apply with newton=True only "
                                  f"(without it each step is the linearised solve); set newton=True or leave "
