@@ -290,6 +290,13 @@ class CoarseCorrection(eqx.Module):
         return jnp.where(self.ok, agg.prolong(zc.reshape(rc.shape)) * self.mask[:, None], 0.0)
 
 
+def grid_layout(lin, n: int) -> tuple[int, ...] | None:
+    """The shape of the grid on which a grid interaction of the linearisation `lin` lays out
+    all `n` particles (the two-level preconditioner's blocks are blocks of it), or `None`."""
+    shape = lin.grid_shape()
+    return None if shape is None or int(np.prod(shape)) != n else tuple(shape)
+
+
 def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Array, "N"], d: int,
                       linear: bool = False) -> CoarseCorrection | None:
     r"""The coarse part $r \mapsto P A_c^{-1} P^\top r$ `(N, d) -> (N, d)` of the two-level
@@ -304,8 +311,8 @@ def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Arr
     never loads and `P` maps to zero. `1e-3` of each block's free mass is added to its modes'
     diagonal, so that the factorisation exists; elsewhere it shifts $A_c$ by at most about
     `1e-3` of its mass part."""
-    shape = lin.grid_shape()
-    if shape is None or int(np.prod(shape)) != mass.shape[0]:
+    shape = grid_layout(lin, mass.shape[0])
+    if shape is None:
         return None
     agg = Aggregation(shape, linear)
     alpha, beta, mass, mask = jax.lax.stop_gradient((alpha, beta, mass, mask))
@@ -320,7 +327,7 @@ def coarse_correction(lin, alpha, beta, mass: Float[Array, "N"], mask: Float[Arr
         L_inv = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
         inverse = L_inv.T @ L_inv
         L = 0.5 * (inverse + inverse.T)
-    return CoarseCorrection(tuple(shape), linear, linear, L, ok, mask)
+    return CoarseCorrection(shape, linear, linear, L, ok, mask)
 
 
 # -- the band of a banded matrix (hard constraints on a chain) ---------------------------------

@@ -58,7 +58,7 @@ import optimistix as optx
 
 from .._cg import ConjugateGradient
 from .._newton import LineSearchNewton
-from .._preconditioner import Aggregation, CoarseCorrection, coarse_correction
+from .._preconditioner import Aggregation, CoarseCorrection, coarse_correction, grid_layout
 from .._relative import Relative
 from .._vector_field import field_of
 from .base import AbstractPartitionedSolver
@@ -150,13 +150,22 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         field = field_of(terms, self)
         x0, v0 = y0
         m, free = args
-        self._check_two_level(field, x0, v0, m, t0)
+        one_solve = self._one_solve_applies(field)
+        layout = None  # the grid laying out every particle, where the set-up needs it
+        if self.two_level is True or (one_solve and self._uses_two_level(m.shape[0], reverse=True)):
+            layout = grid_layout(jax.eval_shape(lambda: field.linearise(x0, v0, m, t0)), m.shape[0])
+        if self.two_level is True and layout is None:
+            # (The solves would take Jacobi's preconditioner alone.)
+            raise ValueError(
+                f"{type(self).__name__}.two_level=True: the two-level preconditioner coarsens the blocks of a grid "
+                f"interaction that lays out every particle (jaxparticles.GridSprings, e.g. layout='grid'), and "
+                f"this system of {m.shape[0]} particles has none; use two_level=None or False (Jacobi's alone)")
         u0 = field.potential_energy(x0, m, t0)
         k0 = _kinetic(v0, m, free)
         zero = jnp.zeros((), x0.dtype)
         channel = None
-        if self._one_solve_applies(field):
-            n = self._reverse_coarse_size(field, x0, v0, m, t0)
+        if one_solve:
+            n = self._reverse_coarse_size(layout, m, x0.shape[1])
             coarse = None if n is None else (jnp.zeros((n, n), v0.dtype), jnp.zeros(2, v0.dtype))
             channel = (jnp.zeros_like(v0), jnp.zeros_like(v0), jnp.zeros(2, v0.dtype), coarse)
         return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0, channel))
@@ -212,19 +221,6 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         least = MIN_TWO_LEVEL_REVERSE if reverse else MIN_TWO_LEVEL
         return self.two_level if self.two_level is not None else n_particles >= least
 
-    def _check_two_level(self, field, x0, v0, m, t0):
-        """`two_level=True` asks for the coarse correction on every solve: refused at set-up
-        where no grid interaction lays out every particle (the solves would take Jacobi's
-        preconditioner alone)."""
-        if self.two_level is not True:
-            return
-        shape = jax.eval_shape(lambda: field.linearise(x0, v0, m, t0)).grid_shape()
-        if shape is None or int(np.prod(shape)) != m.shape[0]:
-            raise ValueError(
-                f"{type(self).__name__}.two_level=True: the two-level preconditioner coarsens the blocks of a grid "
-                f"interaction that lays out every particle (jaxparticles.GridSprings, e.g. layout='grid'), and "
-                f"this system of {m.shape[0]} particles has none; use two_level=None or False (Jacobi's alone)")
-
     def _coarse(self, lin, m, mask, h, d):
         """The forward solves' coarse correction (constant modes per block), or `None`
         (Jacobi's alone)."""
@@ -232,16 +228,13 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
             return None
         return coarse_correction(lin, self.theta * h, (self.theta * h) ** 2, m, mask[:, 0], d)
 
-    def _reverse_coarse_size(self, field, x0, v0, m, t0):
-        """The size of the reverse pass's coarse matrix (`_reverse_coarse`), or `None` where it
-        has none."""
-        if not self._uses_two_level(m.shape[0], reverse=True):
+    def _reverse_coarse_size(self, layout, m, d):
+        """The size of the reverse pass's coarse matrix (`_reverse_coarse`) on the grid `layout`
+        (`grid_layout`), or `None` where it has none."""
+        if layout is None or not self._uses_two_level(m.shape[0], reverse=True):
             return None
-        shape = jax.eval_shape(lambda: field.linearise(x0, v0, m, t0)).grid_shape()
-        if shape is None or int(np.prod(shape)) != m.shape[0]:
-            return None
-        agg = Aggregation(shape, linear=True)
-        return agg.n_groups * agg.n_modes * x0.shape[1]
+        agg = Aggregation(layout, linear=True)
+        return agg.n_groups * agg.n_modes * d
 
     def _reverse_coarse(self, lin, m, mask, h, d, given):
         r"""`(coarse, handed)`: the transposed solves' coarse correction and what to hand to the
