@@ -16,10 +16,12 @@ checkout is faster).
     python benchmarks/ab_speed.py HEAD~1                      # 16k cloth, pair path
     python benchmarks/ab_speed.py HEAD~1 --side 512 --layout grid --rounds 5
     python benchmarks/ab_speed.py HEAD~1 --stiff --rounds 3   # the implicit steps' workload
+    python benchmarks/ab_speed.py HEAD~1 --stiff --midpoint   # the same with ImplicitMidpoint
 
 With `--stiff` the workload is the stiff-cloth benchmark's (`benchmarks/stiff_cloth.py`): a 64 x
 64 grid cloth at 1e5 N/m hung from two corners, 1 s of `jp.ImplicitEuler` at 1/60 s, and the
-gradient of a loss of its final positions with respect to (stiffness, damping).
+gradient of a loss of its final positions with respect to (stiffness, damping); with
+`--midpoint`, `jp.ImplicitMidpoint` instead.
 """
 
 import argparse
@@ -71,13 +73,13 @@ def calls_for(mod, side, layout):
     return {"forward": lambda: fwd(th), "gradient": lambda: grad(th)}
 
 
-def stiff_calls_for(mod, side):
-    """Zero-argument forward and gradient calls of the stiff-cloth benchmark's ImplicitEuler row
+def stiff_calls_for(mod, side, solver="ImplicitEuler"):
+    """Zero-argument forward and gradient calls of the stiff-cloth benchmark's `solver` row
     (1 s at 1/60 s, k = 1e5 N/m), built with package `mod`."""
     from stiff_cloth import DAMPING, T1, cloth, make_run
 
     p, system = cloth(side, 1e5, jp=mod)
-    _, _, stiff_loss = make_run(p, mod.ImplicitEuler(), 1 / 60, T1, jp=mod)
+    _, _, stiff_loss = make_run(p, getattr(mod, solver)(), 1 / 60, T1, jp=mod)
     fwd, grad = jax.jit(stiff_loss), jax.jit(jax.grad(stiff_loss))
     th = jnp.array([1e5, DAMPING])
     return {"forward": lambda: fwd(th, system), "gradient": lambda: grad(th, system)}
@@ -91,17 +93,21 @@ def main(argv=None):
     ap.add_argument("--layout", choices=["pairs", "grid"], default="pairs")
     ap.add_argument("--rounds", type=int, default=7, help="round-robin rounds; each time is the best of them")
     ap.add_argument("--stiff", action="store_true", help="the stiff cloth's implicit steps (side 64 unless --side)")
+    ap.add_argument("--midpoint", action="store_true", help="with --stiff: jp.ImplicitMidpoint, not jp.ImplicitEuler")
     args = ap.parse_args(argv)
     side = args.side or (64 if args.stiff else 128)
+    solver = "ImplicitMidpoint" if args.midpoint else "ImplicitEuler"
+    if args.midpoint and not args.stiff:
+        ap.error("--midpoint goes with --stiff")
     with tempfile.TemporaryDirectory() as root:
         old = old_package(args.rev, root)
         calls = {}
         for name, mod in (("old", old), ("new", jp)):
-            made = stiff_calls_for(mod, side) if args.stiff else calls_for(mod, side, args.layout)
+            made = stiff_calls_for(mod, side, solver) if args.stiff else calls_for(mod, side, args.layout)
             for kind, call in made.items():
                 calls[f"{name} {kind}"] = call
         t = interleaved_best_times(calls, args.rounds)
-    workload = "stiff cloth, ImplicitEuler, 60 steps" if args.stiff else f"{args.layout}, {STEPS} steps"
+    workload = f"stiff cloth, {solver}, 60 steps" if args.stiff else f"{args.layout}, {STEPS} steps"
     print(f"{cpu_model()}; {side * side} particles, {workload} per call, best of {args.rounds} rounds")
     for kind in ("forward", "gradient"):
         print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")

@@ -30,9 +30,9 @@ Jacobian by `jax.linearize`, `lineax.GMRES`), started from the linearised step: 
 energy whose stiffness grows from nothing within the step, such as `1 - cos θ` bending).
 
 Gradients flow through both solves by implicit differentiation (lineax's and optimistix's
-rules; with one linear solve a step and reverse-only forces, `_one_step`'s rule, the same
-implicit function theorem in one pullback, which takes each step's Δv from the forward pass
-instead of solving for it again), never through the iterations. The conjugate
+rules; for the linearised steps with reverse-only forces, `_one_step`'s rule, the same
+implicit function theorem with one pullback a solve, which takes each step's iterates from the
+forward pass instead of solving for them again), never through the iterations. The conjugate
 gradients' tolerances are relative to each right-hand side, so the derivative rules' solves,
 whose right-hand sides are cotangents or tangents of any size, are as accurate as the step's.
 A step that fails is reported, raised or returned by `simulate` like every failure, never
@@ -138,21 +138,25 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         # the energies, not from the forces) and solves with it.
         return self.newton
 
-    def _one_solve_applies(self, field) -> bool:
-        """Whether each step is `_one_step`'s: one linearised solve, with reverse-only forces."""
-        iterations = self.default_iterations if self.iterations is None else self.iterations
-        return field.reverse_mode and iterations == 1 and not self.newton
+    def _iterations(self) -> int:
+        """Linear solves a step: the linearised step and its corrections."""
+        return self.default_iterations if self.iterations is None else self.iterations
+
+    def _own_rule_applies(self, field) -> bool:
+        """Whether each step is `_one_step`'s: the linearised solves (no Newton), with
+        reverse-only forces."""
+        return field.reverse_mode and not self.newton
 
     def init(self, terms, t0, t1, y0, args):
         # The energy budget (both methods; see their docstrings): the initial energy (J) and its
         # size, the energy supplied so far, and the lowest potential energy so far. Then, for
-        # `_one_step`'s steps, its channel (Δv, λ, flags), all zeros here (see there).
+        # `_one_step`'s steps, its channel (Δvs, λs, flags, coarse), all zeros here (see there).
         field = field_of(terms, self)
         x0, v0 = y0
         m, free = args
-        one_solve = self._one_solve_applies(field)
+        own_rule = self._own_rule_applies(field)
         layout = None  # the grid laying out every particle, where the set-up needs it
-        if self.two_level is True or (one_solve and self._uses_two_level(m.shape[0], reverse=True)):
+        if self.two_level is True or (own_rule and self._uses_two_level(m.shape[0], reverse=True)):
             layout = grid_layout(jax.eval_shape(lambda: field.linearise(x0, v0, m, t0)), m.shape[0])
         if self.two_level is True and layout is None:
             # (The solves would take Jacobi's preconditioner alone.)
@@ -164,10 +168,11 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         k0 = _kinetic(v0, m, free)
         zero = jnp.zeros((), x0.dtype)
         channel = None
-        if one_solve:
+        if own_rule:
             n = self._reverse_coarse_size(layout, m, x0.shape[1])
             coarse = None if n is None else (jnp.zeros((n, n), v0.dtype), jnp.zeros(2, v0.dtype))
-            channel = (jnp.zeros_like(v0), jnp.zeros_like(v0), jnp.zeros(2, v0.dtype), coarse)
+            solves = jnp.zeros((self._iterations(),) + v0.shape, v0.dtype)
+            channel = (solves, solves, jnp.zeros(2, v0.dtype), coarse)
         return jax.lax.stop_gradient(((k0 + u0, k0 + jnp.abs(u0)), zero, u0, channel))
 
     def _gained(self, e_start, size_start, supplied, u_low, k1, u1):
@@ -196,7 +201,7 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del made_jump
         field = field_of(terms, self)
-        if self._one_solve_applies(field):
+        if self._own_rule_applies(field):
             y1, result, solver_state = _one_step_jit(self, field, t0, t1, y0, args, solver_state)
             return y1, None, dict(y0=y0, y1=y1), solver_state, result
         y1, result = _step(self, field, t0, t1, y0, args)
@@ -320,14 +325,6 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         free particles."""
         return (h * f0 - self.theta * h * h * lin.stiffness_mv(v0)) * mask
 
-    def _first_solve(self, f0, lin, diagonal, v0, m, mask, h):
-        """Baraff–Witkin's linearised step: `(Δv, failed, solve)`, with the `solve` of its
-        matrix (`_solver_of`), for more solves with it."""
-        coarse = self._coarse(lin, m, mask, h, v0.shape[1])
-        solve = self._solver_of(lin, diagonal, coarse, mask, m[:, None], h)
-        dv, failed = solve(self._step_rhs(f0, lin, v0, mask, h))
-        return dv, failed, solve
-
     def _residual(self, field, dv, x0, v0, m, mask, mass, h, t):
         """The θ-method's residual `M Δv - h f(x_θ, v_θ)` (N·s) `(N, d)` at `dv`."""
         vt = v0 + self.theta * dv
@@ -343,24 +340,30 @@ class AbstractImplicitSolver(AbstractPartitionedSolver):
         force_error = eps * (jnp.max(jnp.abs(x0)) * stiff + jnp.max(jnp.abs(v0)) * damp + jnp.abs(f0))
         return jax.lax.stop_gradient(10 * optx.rms_norm(mask * h * force_error / diagonal))
 
-    def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t):
-        """`(Δv, cg_failed, diverged)`: Baraff–Witkin's linearised step, then simplified-Newton
-        corrections with the same matrix; `diverged` where the class checks its corrections
-        (`checks_corrections`) and the last left a larger residual than the linearised step's."""
-        dv, failed, solve = self._first_solve(f0, lin, diagonal, v0, m, mask, h)
-        iterations = self.default_iterations if self.iterations is None else self.iterations
+    def _linearised(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, solve=None):
+        """`(Δvs, cg_failed, diverged)`: Baraff–Witkin's linearised step, then simplified-Newton
+        corrections with the same matrix, `Δvs` the list of `(N, d)` iterates (m/s, one a
+        solve; the last is the step's); `diverged` where the class checks its corrections
+        (`checks_corrections`) and the last left a larger residual than the linearised step's.
+        `solve`: the step matrix's (`_solver_of`), default the forward solves'."""
+        if solve is None:
+            coarse = self._coarse(lin, m, mask, h, v0.shape[1])
+            solve = self._solver_of(lin, diagonal, coarse, mask, mass, h)
+        dv, failed = solve(self._step_rhs(f0, lin, v0, mask, h))
+        dvs = [dv]
         size = lambda r: optx.rms_norm(mask * r / diagonal)  # in m/s of Δv (Jacobi-scaled)
         first = None
-        for _ in range(iterations - 1):
+        for _ in range(self._iterations() - 1):
             residual = self._residual(field, dv, x0, v0, m, mask, mass, h, t)
             first = size(residual) if first is None else first
             delta, failed_now = solve(-residual * mask)
             dv, failed = dv + delta, failed | failed_now
+            dvs.append(dv)
         if first is None or not self.checks_corrections or self.newton:  # (Newton checks itself)
-            return dv, failed, jnp.zeros((), bool)
+            return dvs, failed, jnp.zeros((), bool)
         last = size(self._residual(field, dv, x0, v0, m, mask, mass, h, t))
         floor = self._rounding_floor(lin, f0, x0, v0, mask, diagonal, h)  # (residuals below it are noise)
-        return dv, failed, jax.lax.stop_gradient(~(last <= first + floor))
+        return dvs, failed, jax.lax.stop_gradient(~(last <= first + floor))
 
     def _newton(self, field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, guess):
         theta = self.theta
@@ -408,7 +411,8 @@ def _step(solver, field, t0, t1, y0, args):
     f0 = field.total_force(x0, v0, m, mask[:, 0], t)
     lin = field.linearise(x0, v0, m, t)
     diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, x0)
-    dv, failed, diverged = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
+    dvs, failed, diverged = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
+    dv = dvs[-1]
     result = _step_result(failed, diverged)
     if solver.newton:
         dv, newton_result = solver._newton(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, dv)
@@ -425,7 +429,7 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
     return jax.lax.stop_gradient((mass + lin.diagonal(alpha, beta, like)) * mask + (1 - mask))
 
 
-# -- one linearised solve a step, with its own reverse rule -------------------------------------
+# -- the linearised solves of a step, with their own reverse rule ------------------------------
 #
 # With one solve a step (`ImplicitEuler`'s default) the step is Δv = A(s)⁻¹ b(s), s the state
 # and the system's parameters, A = M + θh D̃ + θ²h² K̃ and b = h f - θh² K̃ v, both from the same
@@ -434,41 +438,56 @@ def _diagonal(lin, mass, mask, alpha, beta, like):
 # r(·, Δv) at λ, one pullback through
 #     h f - K̃ (θh² v + θ²h² Δv) - θh D̃ Δv - M Δv,
 # where lineax's rule for the solve and the right-hand side's own derivative take two products
-# with K̃ in reverse. The rule also pulls back the update x1 = x0 + h (v0 + θ Δv), v1 = v0 + Δv
-# (the state kept where the step was not taken) by hand. Reverse mode only (a `custom_vjp`):
-# `step` uses it where the forces carry their reverse rules.
+# with K̃ in reverse.
 #
-# The rule needs the step's Δv, not a solve for it. A step loop's reverse pass reruns each step
-# from its checkpoint (diffrax's checkpoints hold states, not solves), and a rerun that solved
-# again would cost a forward solve a step. So the whole step is one rule (`_one_step`), whose
-# forward pass saves its inputs alone: in the rerun nothing of its forward solve is used, and
-# the compiler drops it. Its reverse pass gets the step's Δv and whether it was taken through a
-# channel in the solver's state, `(Δv, λ, flags, coarse)` `((N, d), (N, d), (2,), ...)`, the
-# last the reverse pass's coarse factor and its `(ok, age)` (`_reverse_coarse`; `None` without
-# one):
+# Each simplified-Newton correction after it (`iterations > 1`, `ImplicitMidpoint`'s default)
+# is one more solve with the same matrix, Δv_{k+1} = Δv_k + δ_k with A δ_k = g(s, Δv_k),
+# g(s, Δv) = h f(x_θ, v_θ) - M Δv the θ-method's residual at Δv. In reverse, from the last
+# correction back: with c the cotangent of Δv_{k+1} and λ_k = A⁻¹ c, the cotangent of s gains
+# that of g(·, Δv_k) - A(·) δ_k at λ_k, and Δv_k's is c + (∂g/∂Δv_k)ᵀ λ_k (one pullback of the
+# forces at x_θ, v_θ); then the first solve's rule as above, with Δv_1's cotangent. One
+# transposed solve a solve, as in the forward pass.
 #
-# - forward, each step writes its Δv and `flags = (1, taken)` into the channel it returns,
-#   which the next step receives;
+# The rule also pulls back the update x1 = x0 + h (v0 + θ Δv), v1 = v0 + Δv (the state kept
+# where the step was not taken) by hand. Reverse mode only (a `custom_vjp`): `step` uses it
+# where the forces carry their reverse rules and Newton's method is off.
+#
+# The rule needs the step's iterates Δv_k, not solves for them. A step loop's reverse pass
+# reruns each step from its checkpoint (diffrax's checkpoints hold states, not solves), and a
+# rerun that solved again would cost the forward solves again. So the whole step is one rule
+# (`_one_step`), whose forward pass saves its inputs alone: in the rerun nothing of its forward
+# solves is used, and the compiler drops them. Its reverse pass gets the step's iterates and
+# whether it was taken through a channel in the solver's state, `(Δvs, λs, flags, coarse)`
+# `((n, N, d), (n, N, d), (2,), ...)` for `n` solves a step, the last the reverse pass's coarse
+# factor and its `(ok, age)` (`_reverse_coarse`; `None` without one):
+#
+# - forward, each step writes its iterates and `flags = (1, taken)` into the channel it
+#   returns, which the next step receives;
 # - in reverse, each step's rule returns, as the cotangent of the channel it received, that
-#   channel's own Δv and flags (the previous step's) with its λ. The reverse pass of the step
-#   loop hands this to the previous step's rule as the cotangent of its channel output.
+#   channel's own iterates and flags (the previous step's) with its λs. The reverse pass of the
+#   step loop hands this to the previous step's rule as the cotangent of its channel output.
 #
-# So a rule whose channel cotangent has flags[0] == 1 has its own step's Δv and outcome. Where
-# none came (the loop's last step, whose channel output nothing uses; a step called on its own;
-# a channel fanned out to several steps, whose cotangents add up to flags[0] != 1) it solves
-# for Δv itself, as its forward pass did. λ is the transposed solve's warm start: consecutive
-# steps' λ differ little (A changes little over a step, and the cotangent of Δv is that of the
-# state, smooth in time), and a transposed solve from zero takes several times the forward
-# solve's iterations on a loss's smooth cotangent; each step's starts from the λ of the step
-# after it, which the reverse pass has just solved; the coarse factor travels back the same way.
-# The channel's values enter nothing else
-# (they are `init`'s constants, under `stop_gradient`, and each step's outputs), so no gradient
-# sees them: Δv and the flags are the values the forward pass computed, and a guess changes
-# where conjugate gradients start, not the solution they converge to (within their tolerances).
+# So a rule whose channel cotangent has flags[0] == 1 has its own step's iterates and outcome.
+# Where none came (the loop's last step, whose channel output nothing uses; a step called on its
+# own; a channel fanned out to several steps, whose cotangents add up to flags[0] != 1) it
+# solves for them itself, as its forward pass did. The λs are the transposed solves' warm
+# starts: consecutive steps' λ differ little (A changes little over a step, and the cotangent of
+# Δv is that of the state, smooth in time), and a transposed solve from zero takes several
+# times the forward solve's iterations on a loss's smooth cotangent; each step's k-th starts
+# from the k-th λ of the step after it, which the reverse pass has just solved; the coarse
+# factor travels back the same way. The channel's values enter nothing else (they are `init`'s
+# constants, under `stop_gradient`, and each step's outputs), so no gradient sees them: the
+# iterates and the flags are the values the forward pass computed, and a guess changes where
+# conjugate gradients start, not the solution they converge to (within their tolerances).
 
 
 def _forces_and_linearisation(field, x0, v0, m, mask, t):
     return field.total_force(x0, v0, m, mask[:, 0], t), field.linearise(x0, v0, m, t)
+
+
+def _add_cotangents(a, b):
+    """The sum of two cotangent trees of the same primal (integer leaves' `float0` kept)."""
+    return jax.tree.map(lambda p, q: p if p.dtype == jax.dtypes.float0 else p + q, a, b)
 
 
 # The rule's forward and reverse passes are each a compiled-program boundary, as `_step` is:
@@ -477,29 +496,35 @@ def _forces_and_linearisation(field, x0, v0, m, mask, t):
 # each is traced once for all of them. XLA inlines them, so the program it runs is the same.
 @eqx.filter_jit
 def _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget):
-    """`(x1, v1, Δv, failed, gained, budget)`: the linearised step from `(x0, v0)`, taken
-    (`x1, v1`) unless its solve `failed` or it `gained` energy beyond the budget."""
+    """`(x1, v1, Δvs, failed, refused, budget)`: the linearised step from `(x0, v0)` and its
+    corrections (`Δvs` `(n, N, d)`, one iterate a solve), taken (`x1, v1`) unless a solve
+    `failed`, or it is `refused`: its corrections diverged or it gained energy beyond the
+    budget."""
     field = eqx.combine(arrays, static)
     theta = solver.theta
     h = t1 - t0
-    f0, lin = _forces_and_linearisation(field, x0, v0, m, mask, t0 + theta * h)
-    diagonal = _diagonal(lin, m[:, None], mask, theta * h, (theta * h) ** 2, v0)
-    dv, failed, _ = solver._first_solve(f0, lin, diagonal, v0, m, mask, h)
+    t = t0 + theta * h
+    mass = m[:, None]
+    f0, lin = _forces_and_linearisation(field, x0, v0, m, mask, t)
+    diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, v0)
+    dvs, failed, diverged = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t)
+    dv = dvs[-1]
     x1, v1 = x0 + h * (v0 + theta * dv), v0 + dv
-    gained, budget = solver._budget(field, t0, t1, (x0, v0), (x1, v1), (m, mask[:, 0]), budget, ~failed)
-    taken = ~failed & ~gained
+    gained, budget = solver._budget(field, t0, t1, (x0, v0), (x1, v1), (m, mask[:, 0]), budget, ~failed & ~diverged)
+    refused = gained | diverged
+    taken = ~failed & ~refused
     x1, v1 = jnp.where(taken, x1, x0), jnp.where(taken, v1, v0)
-    return x1, v1, dv, failed, gained, budget
+    return x1, v1, jnp.stack(dvs), failed, refused, budget
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
 def _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, channel):
-    """`(x1, v1, failed, gained, budget, channel)`: one linearised step of the vector field
-    `eqx.combine(arrays, static)` with its energy check (`AbstractImplicitSolver._budget`);
-    `channel` as above."""
-    x1, v1, dv, failed, gained, budget = _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget)
-    flags = jnp.stack([jnp.ones((), dv.dtype), (~failed & ~gained).astype(dv.dtype)])
-    return x1, v1, failed, gained, budget, (dv, jnp.zeros_like(dv), flags, jax.tree.map(jnp.zeros_like, channel[3]))
+    """`(x1, v1, failed, refused, budget, channel)`: the linearised solves of one step of the
+    vector field `eqx.combine(arrays, static)` with its checks (`_one_step_forward`); `channel`
+    as above."""
+    x1, v1, dvs, failed, refused, budget = _one_step_forward(solver, static, arrays, t0, t1, x0, v0, m, mask, budget)
+    flags = jnp.stack([jnp.ones((), dvs.dtype), (~failed & ~refused).astype(dvs.dtype)])
+    return x1, v1, failed, refused, budget, (dvs, jnp.zeros_like(dvs), flags, jax.tree.map(jnp.zeros_like, channel[3]))
 
 
 def _one_step_fwd(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, channel):
@@ -510,51 +535,78 @@ def _one_step_fwd(solver, static, arrays, t0, t1, x0, v0, m, mask, budget, chann
 @eqx.filter_jit
 def _one_step_bwd(solver, static, residuals, cotangents):
     arrays, t0, t1, x0, v0, m, mask, budget, channel = residuals
-    c_x1, c_v1, _, _, _, (given_dv, later, flags, given_coarse) = cotangents
+    c_x1, c_v1, _, _, _, (given_dvs, later, flags, given_coarse) = cotangents
     theta = solver.theta
     h = t1 - t0
-    alpha, beta = theta * h, (theta * h) ** 2
+    t = t0 + theta * h
     mass = m[:, None]
     state = lambda arrays, x0, v0, m, t: _forces_and_linearisation(eqx.combine(arrays, static), x0, v0, m, mask, t)
-    (f0, lin), state_pullback = jax.vjp(state, arrays, x0, v0, m, t0 + theta * h)
+    (f0, lin), state_pullback = jax.vjp(state, arrays, x0, v0, m, t)
     # The step matrix's solves, preconditioned as the reverse pass's (`MIN_TWO_LEVEL_REVERSE`,
     # `_reverse_coarse`).
-    diagonal = _diagonal(lin, mass, mask, alpha, beta, v0)
+    diagonal = _diagonal(lin, mass, mask, theta * h, (theta * h) ** 2, v0)
     coarse, handed = solver._reverse_coarse(lin, m, mask, h, v0.shape[1], given_coarse)
     solve = solver._solver_of(lin, diagonal, coarse, mask, mass, h)
 
-    def own():  # the step's own Δv and outcome, where no later step handed them back
-        dv, failed = solve(solver._step_rhs(f0, lin, v0, mask, h))
-        y1 = (x0 + h * (v0 + theta * dv), v0 + dv)
-        gained, _ = solver._budget(eqx.combine(arrays, static), t0, t1, (x0, v0), y1, (m, mask[:, 0]), budget, ~failed)
-        return dv, ~failed & ~gained
+    def own():  # the step's own iterates and outcome, where no later step handed them back
+        field = eqx.combine(arrays, static)
+        dvs, failed, diverged = solver._linearised(field, lin, f0, diagonal, x0, v0, m, mask, mass, h, t, solve)
+        y1 = (x0 + h * (v0 + theta * dvs[-1]), v0 + dvs[-1])
+        gained, _ = solver._budget(field, t0, t1, (x0, v0), y1, (m, mask[:, 0]), budget, ~failed & ~diverged)
+        return jnp.stack(dvs), ~failed & ~gained & ~diverged
 
-    dv, taken = jax.lax.cond(flags[0] == 1, lambda: (given_dv, flags[1] > 0.5), own)
-    dv, taken = jax.lax.stop_gradient((dv, taken))
+    dvs, taken = jax.lax.cond(flags[0] == 1, lambda: (given_dvs, flags[1] > 0.5), own)
+    dvs, taken = jax.lax.stop_gradient((dvs, taken))
     # The update x1 = x0 + h (v0 + θ Δv), v1 = v0 + Δv, where taken (else the state is kept).
     c_x1, c_kept_x = jnp.where(taken, c_x1, 0.0), jnp.where(taken, 0.0, c_x1)
     c_v1, c_kept_v = jnp.where(taken, c_v1, 0.0), jnp.where(taken, 0.0, c_v1)
-    c_dv = theta * h * c_x1 + c_v1
-    c_h = jnp.sum(c_x1 * (v0 + theta * dv))
-    # The transposed solve (A is symmetric); it raises if it fails, as lineax's do (a reverse
-    # pass has no result to report it in). It starts from the λ of the step after this one.
-    lam, _ = solve(c_dv * mask, throw=True, guess=later * mask)
+    c_dv = theta * h * c_x1 + c_v1  # (of the last iterate)
+    c_h = jnp.sum(c_x1 * (v0 + theta * dvs[-1]))
+    # The transposed solves (A is symmetric), the last solve's first; each raises if it fails, as
+    # lineax's do (a reverse pass has no result to report it in), and starts from the λ of the
+    # same solve in the step after this one.
+    transposed = lambda k, c: solve(c * mask, throw=True, guess=later[k] * mask)[0]
+    lams = [None] * dvs.shape[0]
 
-    def residual(f0, lin, v0, m, h):
+    def correction(arrays, lin, x0, v0, m, t, h, dv, delta):  # g(s, Δv) - A δ
+        vt = v0 + theta * dv
+        f = eqx.combine(arrays, static).total_force(x0 + theta * h * vt, vt, m, mask[:, 0], t)
+        a, b = theta * h, (theta * h) ** 2
+        return (h * f - m[:, None] * (dv + delta) - lin.step_mv(a, b)(delta)) * mask
+
+    c_arrays = c_lin = None
+    c_x0_r = c_v0_r = c_m_r = jnp.zeros((), v0.dtype)
+    c_t = c_h_r = jnp.zeros((), v0.dtype)
+    for k in range(dvs.shape[0] - 1, 0, -1):
+        lams[k] = transposed(k, c_dv)
+        _, pullback = jax.vjp(correction, arrays, lin, x0, v0, m, t, h, dvs[k - 1], dvs[k] - dvs[k - 1])
+        ca, cl, cx, cv, cm, ct, ch, c_prev, _ = pullback(lams[k])
+        c_arrays = ca if c_arrays is None else _add_cotangents(c_arrays, ca)
+        c_lin = cl if c_lin is None else _add_cotangents(c_lin, cl)
+        c_x0_r, c_v0_r, c_m_r, c_t, c_h_r = c_x0_r + cx, c_v0_r + cv, c_m_r + cm, c_t + ct, c_h_r + ch
+        c_dv = c_dv + c_prev
+    lams[0] = transposed(0, c_dv)
+    dv = dvs[0]
+
+    def first(f0, lin, v0, m, h):  # b(s) - A(s) Δv_1
         a, b = theta * h, (theta * h) ** 2
         r = h * f0 - lin.stiffness_mv(theta * h * h * v0 + b * dv) - a * lin.damping_mv(dv) - m[:, None] * dv
         return r * mask
 
-    _, residual_pullback = jax.vjp(residual, f0, lin, v0, m, h)
-    c_f0, c_lin, c_v0_r, c_m_r, c_h_r = residual_pullback(lam)
-    c_arrays, c_x0_s, c_v0_s, c_m_s, c_t = state_pullback((c_f0, c_lin))
+    _, first_pullback = jax.vjp(first, f0, lin, v0, m, h)
+    c_f0, cl, cv, cm, ch = first_pullback(lams[0])
+    c_lin = cl if c_lin is None else _add_cotangents(c_lin, cl)
+    c_v0_r, c_m_r, c_h_r = c_v0_r + cv, c_m_r + cm, c_h_r + ch
+    ca, c_x0_s, c_v0_s, c_m_s, ct = state_pullback((c_f0, c_lin))
+    c_arrays = ca if c_arrays is None else _add_cotangents(c_arrays, ca)
+    c_t = c_t + ct
     c_h = c_h + c_h_r  # (t = t0 + θ h, h = t1 - t0)
     c_t0, c_t1 = (1 - theta) * c_t - c_h, theta * c_t + c_h
-    c_x0 = c_kept_x + c_x1 + c_x0_s
+    c_x0 = c_kept_x + c_x1 + c_x0_s + c_x0_r
     c_v0 = c_kept_v + c_v1 + h * c_x1 + c_v0_r + c_v0_s
     zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
     return (c_arrays, c_t0, c_t1, c_x0, c_v0, c_m_r + c_m_s, zeros(mask), zeros(budget),
-            (channel[0], lam, channel[2], handed))
+            (channel[0], jnp.stack(lams), channel[2], handed))
 
 
 _one_step.defvjp(_one_step_fwd, _one_step_bwd)
@@ -568,9 +620,9 @@ def _one_step_jit(solver, field, t0, t1, y0, args, solver_state):
     m, free = args
     mask = jnp.asarray(free, x0.dtype)[:, None]
     arrays, static = eqx.partition(field, eqx.is_array)
-    x1, v1, failed, gained, budget, channel = _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask,
-                                                        solver_state[:3], solver_state[3])
-    return (x1, v1), _step_result(failed, gained), (*budget, channel)
+    x1, v1, failed, refused, budget, channel = _one_step(solver, static, arrays, t0, t1, x0, v0, m, mask,
+                                                         solver_state[:3], solver_state[3])
+    return (x1, v1), _step_result(failed, refused), (*budget, channel)
 
 
 def _step_result(cg_failed, gained) -> diffrax.RESULTS:
@@ -613,7 +665,7 @@ class ImplicitEuler(AbstractImplicitSolver):
         out: `True` always (a system without one is refused at set-up with a `ValueError`),
         `False` never (Jacobi's alone), `None` (default) from 2048
         particles on, where it pays for its set-up each step, and in the transposed solves of
-        a reverse pass (one solve a step) from 1024 on.
+        a reverse pass (the linearised steps' own rule) from 1024 on.
     - `newton`: iterate to the exact implicit step (Newton's method with a backtracking line
         search, from the linearised step). Default `False`.
     - `newton_rtol`, `newton_atol` (m/s): Newton's (and its GMRES's) tolerances on $\Delta v$
