@@ -51,6 +51,19 @@ def _point_segment(p, a, b):
     return safe_norm(p - (a + t * ab))
 
 
+def _nearest_candidate(candidates):
+    """The distance (m) from the nearest of point–segment `candidates` `[(p, a, b), ...]` (each
+    `(d,)`): the nearest is chosen by their distances, with no derivative, and then measured
+    once, with one. The value is the smallest of their distances and the gradient the nearest
+    one's (at an exact tie, the first's): one differentiated distance, where the minimum of all
+    of them would carry every candidate's derivatives (each order of them, in an implicit step's
+    Hessian and its reverse pass)."""
+    fixed = jax.lax.stop_gradient(candidates)
+    k = jnp.argmin(jnp.stack([_point_segment(*c) for c in fixed]))
+    pick = lambda i: jax.lax.select_n(k, *(c[i] for c in candidates))
+    return _point_segment(pick(0), pick(1), pick(2))
+
+
 def point_triangle_distance(p, a, b, c):
     """Distance (m) from point `p` to the triangle `abc` (each `(3,)`): to the plane where `p`
     projects inside it, else to the nearest edge. Finite, with finite gradients, for a
@@ -62,7 +75,7 @@ def point_triangle_distance(p, a, b, c):
     inside = nn > 0
     for u, w in ((a, b), (b, c), (c, a)):
         inside = inside & (jnp.sum(jnp.cross(w - u, q - u) * n) >= 0)
-    edges = jnp.minimum(jnp.minimum(_point_segment(p, a, b), _point_segment(p, b, c)), _point_segment(p, c, a))
+    edges = _nearest_candidate([(p, a, b), (p, b, c), (p, c, a)])
     return jnp.where(inside, safe_norm(p - jnp.where(inside, q, p + 1.0)), edges)
 
 
@@ -79,8 +92,7 @@ def segment_distance(a, b, c, d):
     s, t = (B * F - C * E) / safe, (A * F - B * C) / safe
     interior = regular & (s > 0) & (s < 1) & (t > 0) & (t < 1)
     s, t = jnp.where(interior, s, 0.5), jnp.where(interior, t, 0.5)
-    ends = jnp.minimum(jnp.minimum(_point_segment(a, c, d), _point_segment(b, c, d)),
-                       jnp.minimum(_point_segment(c, a, b), _point_segment(d, a, b)))
+    ends = _nearest_candidate([(a, c, d), (b, c, d), (c, a, b), (d, a, b)])
     return jnp.where(interior, safe_norm(a + s * d1 - (c + t * d2)), ends)
 
 
