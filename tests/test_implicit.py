@@ -445,7 +445,9 @@ def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged
     # thresholds is reused.)
     from jaxparticles._solver import implicit
     monkeypatch.setattr(implicit, "MIN_TWO_LEVEL_REVERSE", 100)
-    p, grid = _grid_cloth(10, 10, 1e4)
+    # (Structural springs alone: each offset family is a pass of its own in the programs, and
+    # the preconditioner, which the Galerkin tests check on every family, carries no derivative.)
+    p, grid = jp.scenes.cloth(10, 10, mass=0.5, stiffness=1e4, damping=2.0, shear=False, layout="grid")
     families = len(grid.forces[1].offsets)
 
     def run(k, two_level):
