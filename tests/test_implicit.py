@@ -500,8 +500,8 @@ def test_pinned_particles_stay_exactly_put_and_coincident_particles_stay_finite(
 def test_an_unconverged_solve_is_a_failure_raised_or_returned():
     p, system = jp.scenes.cloth(6, 6, stiffness=1e5)
     starved = jp.ImplicitEuler(max_cg_steps=2)
-    with pytest.raises(Exception, match="did not converge"):
-        jax.jit(lambda s: jp.simulate(s, p, t1=0.1, dt=1 / 60, solver=starved).x)(system).block_until_ready()
+    # Raised under jit(grad): the failure of the forward pass's solves, through the steps' reverse
+    # rule (its raising under jit alone is the same check, `tests/test_failures.py`).
     with pytest.raises(Exception, match="did not converge"):
         jax.jit(jax.grad(lambda k: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.forces[1].stiffness, system, k), p, t1=0.1,
                                                          dt=1 / 60, solver=starved).x)))(jnp.array(1e5)).block_until_ready()
