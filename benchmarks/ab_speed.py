@@ -17,11 +17,17 @@ checkout is faster).
     python benchmarks/ab_speed.py HEAD~1 --side 512 --layout grid --rounds 5
     python benchmarks/ab_speed.py HEAD~1 --stiff --rounds 3   # the implicit steps' workload
     python benchmarks/ab_speed.py HEAD~1 --stiff --midpoint   # the same with ImplicitMidpoint
+    python benchmarks/ab_speed.py HEAD~1 --self-collision     # a folded mesh's self-collision
 
 With `--stiff` the workload is the stiff-cloth benchmark's (`benchmarks/stiff_cloth.py`): a 64 x
 64 grid cloth at 1e5 N/m hung from two corners, 1 s of `jp.ImplicitEuler` at 1/60 s, and the
 gradient of a loss of its final positions with respect to (stiffness, damping); with
 `--midpoint`, `jp.ImplicitMidpoint` instead.
+
+With `--self-collision` the workload is a float32 `jp.scenes.cloth_mesh` of `side x side`
+vertices (default 24) with `jp.SelfCollision` (thickness 2 cm), folded flat onto itself with
+its layers 1.2 cm apart so that the repulsion acts: its force (`-grad` of the energy) and the
+product of its implicit-step Hessian with a vector, each one call.
 """
 
 import argparse
@@ -85,6 +91,24 @@ def stiff_calls_for(mod, side, solver="ImplicitEuler"):
     return {"forward": lambda: fwd(th, system), "gradient": lambda: grad(th, system)}
 
 
+def self_collision_calls_for(mod, side):
+    """Zero-argument calls of a folded mesh's self-collision force and Hessian-vector product
+    (see the module's docstring), built with package `mod`."""
+    import numpy as np
+
+    p, system = mod.scenes.cloth_mesh(side, side, size=1.0, thickness=0.02, self_collision=100.0)
+    collision = system.forces[-1]
+    x = np.asarray(p.x, np.float64)
+    right = x[:, 0] > 0.5  # folded at x = 0.5 m, the right half laid 1.2 cm above the left
+    x[:, 0] = np.where(right, 1.0 - x[:, 0], x[:, 0])
+    x[:, 2] = np.where(right, 0.012, 0.0)
+    x = jnp.asarray(x + 1e-4 * np.random.default_rng(0).standard_normal(x.shape), jnp.float32)
+    v = jnp.zeros_like(x)
+    force = jax.jit(lambda c, x: -jax.grad(lambda x: c.potential_energy(x, p.m, 0.0))(x))
+    product = jax.jit(lambda c, x: c.hessian(x, v, 0.0).stiffness_mv(x))
+    return {"force": lambda: force(collision, x), "hessian": lambda: product(collision, x)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("rev", help="git revision to compare against (e.g. HEAD~1, a commit hash)")
@@ -94,8 +118,10 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=7, help="round-robin rounds; each time is the best of them")
     ap.add_argument("--stiff", action="store_true", help="the stiff cloth's implicit steps (side 64 unless --side)")
     ap.add_argument("--midpoint", action="store_true", help="with --stiff: jp.ImplicitMidpoint, not jp.ImplicitEuler")
+    ap.add_argument("--self-collision", action="store_true",
+                    help="a folded mesh's self-collision force and Hessian product (side 24 unless --side)")
     args = ap.parse_args(argv)
-    side = args.side or (64 if args.stiff else 128)
+    side = args.side or (64 if args.stiff else 24 if args.self_collision else 128)
     solver = "ImplicitMidpoint" if args.midpoint else "ImplicitEuler"
     if args.midpoint and not args.stiff:
         ap.error("--midpoint goes with --stiff")
@@ -103,12 +129,20 @@ def main(argv=None):
         old = old_package(args.rev, root)
         calls = {}
         for name, mod in (("old", old), ("new", jp)):
-            made = stiff_calls_for(mod, side, solver) if args.stiff else calls_for(mod, side, args.layout)
+            if args.self_collision:
+                made = self_collision_calls_for(mod, side)
+            else:
+                made = stiff_calls_for(mod, side, solver) if args.stiff else calls_for(mod, side, args.layout)
             for kind, call in made.items():
                 calls[f"{name} {kind}"] = call
         t = interleaved_best_times(calls, args.rounds)
     workload = f"stiff cloth, {solver}, 60 steps" if args.stiff else f"{args.layout}, {STEPS} steps"
+    workload = "folded mesh, self-collision" if args.self_collision else workload
     print(f"{cpu_model()}; {side * side} particles, {workload} per call, best of {args.rounds} rounds")
+    if args.self_collision:
+        for kind in ("force", "hessian"):
+            print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
+        return
     for kind in ("forward", "gradient"):
         print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
     print(f"gradient/forward: old {t['old gradient'] / t['old forward']:.2f}x, new {t['new gradient'] / t['new forward']:.2f}x")
