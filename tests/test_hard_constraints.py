@@ -445,20 +445,23 @@ def test_matrix_free_multipliers_equal_the_dense_solve_on_a_long_rope(x64):
         return jp.simulate(system, eqx.tree_at(lambda q: q.x, p, p.x * link / 0.02), t1=0.1, dt=1e-3,
                            solver=jp.VelocityVerlet()).x[-1]
 
-    free, dense = run(0.02), run(0.02, lx.SVD())
-    np.testing.assert_allclose(free, dense, atol=1e-9)
+    def height(link, scale):  # (the motion as auxiliary output; the loss's scale an argument)
+        x = run(link)
+        return scale * jnp.sum(x[:20, 1]), x
+
+    # One program for the motion, the gradient and the differences' values.
+    both = jax.jit(jax.value_and_grad(height, has_aux=True))
+    (_, free), grad = both(0.02, 1.0)
+    np.testing.assert_allclose(free, run(0.02, lx.SVD()), atol=1e-9)
     assert float(jnp.min(free[1:, 1])) < -1e-3  # it fell
-    height = lambda link: jnp.sum(run(link)[:20, 1])
     e = 1e-6
-    # (The loss's scale is an argument: one compiled gradient for both scales below.)
-    scaled_grad = jax.jit(jax.grad(lambda link, scale: scale * height(link)))
-    grad = scaled_grad(0.02, 1.0)
+    value = lambda link: both(link, 1.0)[0][0]
     assert abs(float(grad)) > 1.0
-    np.testing.assert_allclose(grad, (height(0.02 + e) - height(0.02 - e)) / (2 * e), rtol=1e-6)
+    np.testing.assert_allclose(grad, (value(0.02 + e) - value(0.02 - e)) / (2 * e), rtol=1e-6)
     # The derivative is linear in the loss, and the reverse pass's solves, whose right-hand
     # sides are its cotangents, stop relative to those: a loss 2^-40 times smaller (far below
     # the solves' atol) has its gradient scaled by 2^-40, not truncated to 0.
-    tiny = scaled_grad(0.02, 2.0**-40)
+    tiny = both(0.02, 2.0**-40)[1]
     np.testing.assert_allclose(tiny * 2.0**40, grad, rtol=1e-12)
 
 
