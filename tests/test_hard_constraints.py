@@ -141,7 +141,7 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     x = jnp.array([[0.0, 0.0], [a, 0.0], [a, a], [0.0, a]])
     pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [0, 2], [1, 3]])
     lengths = np.linalg.norm(np.asarray(x)[pairs[:, 0]] - np.asarray(x)[pairs[:, 1]], axis=1)
-    rods = [jp.HardConstraint(jp.Distance(r), jnp.asarray(ij)) for ij, r in zip(pairs, lengths)]
+    rods = [jp.HardConstraint(jp.Distance(jnp.asarray(lengths)), jnp.asarray(pairs))]  # (one length a rod)
     omega, v0 = 3.0, jnp.array([0.5, 2.0])  # spin (rad/s) about the centre, and a throw (m/s)
     centre = x.mean(axis=0)
     v = v0 + omega * jnp.stack([-(x[:, 1] - centre[1]), x[:, 0] - centre[0]], axis=1)
@@ -166,8 +166,8 @@ def test_redundant_rods_give_a_rigid_body_without_nan(x64):
     np.testing.assert_allclose(jp.simulate(lsmr, p, t1=1.0, dt=1e-3, solver=diffrax.Tsit5(), saveat=ts).x, xs, atol=1e-8)
     # Through the pseudo-inverse of the singular J W Jᵀ the gradient is finite, and it is the
     # central difference (a rod made longer than its braces allow: least-squares motion).
-    final = value_and_derivative(lambda r: jnp.sum(jp.simulate(eqx.tree_at(lambda s: s.constraints[0].fn.r, system, r), p,
-                                                                   t1=0.1, dt=1e-2).x[-1]))
+    longer = lambda r: eqx.tree_at(lambda s: s.constraints[0].fn.r, system, system.constraints[0].fn.r.at[0].set(r))
+    final = value_and_derivative(lambda r: jnp.sum(jp.simulate(longer(r), p, t1=0.1, dt=1e-2).x[-1]))
     r = jnp.asarray(lengths[0])
     np.testing.assert_allclose(final(r)[1], (final(r + 1e-6)[0] - final(r - 1e-6)[0]) / 2e-6, rtol=1e-6)
 
