@@ -485,9 +485,10 @@ def _forces_and_linearisation(field, x0, v0, m, mask, t):
     return field.total_force(x0, v0, m, mask[:, 0], t), field.linearise(x0, v0, m, t)
 
 
-def _add_cotangents(a, b):
-    """The sum of two cotangent trees of the same primal (integer leaves' `float0` kept)."""
-    return jax.tree.map(lambda p, q: p if p.dtype == jax.dtypes.float0 else p + q, a, b)
+def _sum_cotangents(trees):
+    """The sum of cotangent trees of the same primal (integer leaves' `float0` kept)."""
+    add = lambda a, b: jax.tree.map(lambda p, q: p if p.dtype == jax.dtypes.float0 else p + q, a, b)
+    return functools.reduce(add, trees)
 
 
 # The rule's forward and reverse passes are each a compiled-program boundary, as `_step` is:
@@ -569,22 +570,17 @@ def _one_step_bwd(solver, static, residuals, cotangents):
     lams = [None] * dvs.shape[0]
 
     def correction(arrays, lin, x0, v0, m, t, h, dv, delta):  # g(s, Δv) - A δ
-        vt = v0 + theta * dv
-        f = eqx.combine(arrays, static).total_force(x0 + theta * h * vt, vt, m, mask[:, 0], t)
+        g = -solver._residual(eqx.combine(arrays, static), dv, x0, v0, m, mask, m[:, None], h, t)
         a, b = theta * h, (theta * h) ** 2
-        return (h * f - m[:, None] * (dv + delta) - lin.step_mv(a, b)(delta)) * mask
+        return (g - m[:, None] * delta - lin.step_mv(a, b)(delta)) * mask
 
-    c_arrays = c_lin = None
-    c_x0_r = c_v0_r = c_m_r = jnp.zeros((), v0.dtype)
-    c_t = c_h_r = jnp.zeros((), v0.dtype)
+    corrections = []  # each correction's cotangents of (arrays, lin, x0, v0, m, t, h)
     for k in range(dvs.shape[0] - 1, 0, -1):
         lams[k] = transposed(k, c_dv)
         _, pullback = jax.vjp(correction, arrays, lin, x0, v0, m, t, h, dvs[k - 1], dvs[k] - dvs[k - 1])
-        ca, cl, cx, cv, cm, ct, ch, c_prev, _ = pullback(lams[k])
-        c_arrays = ca if c_arrays is None else _add_cotangents(c_arrays, ca)
-        c_lin = cl if c_lin is None else _add_cotangents(c_lin, cl)
-        c_x0_r, c_v0_r, c_m_r, c_t, c_h_r = c_x0_r + cx, c_v0_r + cv, c_m_r + cm, c_t + ct, c_h_r + ch
-        c_dv = c_dv + c_prev
+        *of_state, c_previous, _ = pullback(lams[k])
+        corrections.append(of_state)
+        c_dv = c_dv + c_previous
     lams[0] = transposed(0, c_dv)
     dv = dvs[0]
 
@@ -594,15 +590,15 @@ def _one_step_bwd(solver, static, residuals, cotangents):
         return r * mask
 
     _, first_pullback = jax.vjp(first, f0, lin, v0, m, h)
-    c_f0, cl, cv, cm, ch = first_pullback(lams[0])
-    c_lin = cl if c_lin is None else _add_cotangents(c_lin, cl)
-    c_v0_r, c_m_r, c_h_r = c_v0_r + cv, c_m_r + cm, c_h_r + ch
-    ca, c_x0_s, c_v0_s, c_m_s, ct = state_pullback((c_f0, c_lin))
-    c_arrays = ca if c_arrays is None else _add_cotangents(c_arrays, ca)
-    c_t = c_t + ct
+    c_f0, c_lin, c_v0_r, c_m_r, c_h_r = first_pullback(lams[0])
+    # Each cotangent of the state and the parameters: this pullback's plus the corrections'.
+    of = lambda i, own: _sum_cotangents([own, *(c[i] for c in corrections)])
+    c_arrays, c_x0_s, c_v0_s, c_m_s, c_t = state_pullback((c_f0, of(1, c_lin)))
+    c_arrays, c_x0_s, c_v0_r, c_m_r = of(0, c_arrays), of(2, c_x0_s), of(3, c_v0_r), of(4, c_m_r)
+    c_t, c_h_r = of(5, c_t), of(6, c_h_r)
     c_h = c_h + c_h_r  # (t = t0 + θ h, h = t1 - t0)
     c_t0, c_t1 = (1 - theta) * c_t - c_h, theta * c_t + c_h
-    c_x0 = c_kept_x + c_x1 + c_x0_s + c_x0_r
+    c_x0 = c_kept_x + c_x1 + c_x0_s
     c_v0 = c_kept_v + c_v1 + h * c_x1 + c_v0_r + c_v0_s
     zeros = lambda tree: jax.tree.map(jnp.zeros_like, tree)
     return (c_arrays, c_t0, c_t1, c_x0, c_v0, c_m_r + c_m_s, zeros(mask), zeros(budget),
