@@ -139,13 +139,10 @@ def main(argv=None):
     workload = f"stiff cloth, {solver}, 60 steps" if args.stiff else f"{args.layout}, {STEPS} steps"
     workload = "folded mesh, self-collision" if args.self_collision else workload
     print(f"{cpu_model()}; {side * side} particles, {workload} per call, best of {args.rounds} rounds")
-    if args.self_collision:
-        for kind in ("force", "hessian"):
-            print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
-        return
-    for kind in ("forward", "gradient"):
+    for kind in ("force", "hessian") if args.self_collision else ("forward", "gradient"):
         print(f"{kind:<9} old {t['old ' + kind] * 1e3:9.1f} ms   new {t['new ' + kind] * 1e3:9.1f} ms   old/new {t['old ' + kind] / t['new ' + kind]:.3f}")
-    print(f"gradient/forward: old {t['old gradient'] / t['old forward']:.2f}x, new {t['new gradient'] / t['new forward']:.2f}x")
+    if not args.self_collision:
+        print(f"gradient/forward: old {t['old gradient'] / t['old forward']:.2f}x, new {t['new gradient'] / t['new forward']:.2f}x")
 
 
 if __name__ == "__main__":

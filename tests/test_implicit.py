@@ -358,8 +358,8 @@ def test_gradients_match_central_differences_under_jit_vmap_and_grad(x64, solver
     np.testing.assert_allclose(forward_of(base[0], tiny) / tiny, grads[0][0], rtol=1e-6)
 
 
-def _grid_cloth(nx, ny, k, layout="grid"):
-    return jp.scenes.cloth(nx, ny, mass=0.5, stiffness=k, damping=2.0, bend=True, layout=layout)
+def _grid_cloth(nx, ny, k, layout="grid", shear=True, bend=True):
+    return jp.scenes.cloth(nx, ny, mass=0.5, stiffness=k, damping=2.0, shear=shear, bend=bend, layout=layout)
 
 
 def _galerkin_check(system, m, mask, x, v, agg, rng):
@@ -447,7 +447,7 @@ def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged
     monkeypatch.setattr(implicit, "MIN_TWO_LEVEL_REVERSE", 100)
     # (Structural springs alone: each offset family is a pass of its own in the programs, and
     # the preconditioner, which the Galerkin tests check on every family, carries no derivative.)
-    p, grid = jp.scenes.cloth(10, 10, mass=0.5, stiffness=1e4, damping=2.0, shear=False, layout="grid")
+    p, grid = _grid_cloth(10, 10, 1e4, shear=False, bend=False)
     families = len(grid.forces[1].offsets)
 
     def run(k, two_level):
