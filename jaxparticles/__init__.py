@@ -29,6 +29,7 @@ from ._example_data import example_data as example_data
 from ._export import export_npz as export_npz, export_vtk as export_vtk
 from ._links import links as links
 from ._fit import FitResult as FitResult, fit as fit, trainable as trainable
+from ._lbfgs import LBFGS as LBFGS, LBFGSState as LBFGSState
 from ._least_squares import fit_least_squares as fit_least_squares
 from ._uncertainty import (
     Direction as Direction,

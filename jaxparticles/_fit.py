@@ -4,7 +4,6 @@ Small and composable, optax-style: `fit` is a Python loop over one jitted optax 
 piece can be used on its own (`trainable` with `eqx.partition`, `squared_error` in any loss).
 """
 
-import functools
 import pathlib
 from collections.abc import Callable
 
@@ -16,6 +15,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from ._lbfgs import LBFGS
 from ._parameters import Parameters, freeze_zeros, thaw_zeros
 from ._serialisation import load, save, saved_header
 
@@ -70,8 +70,11 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     - `loss_fn`: `model -> scalar`, e.g. `squared_error` of a `jp.simulate` against observations.
     - `model`: any pytree (a `jp.System`, or a tuple `(system, particles)`).
     - `where`: picks the trained leaves, e.g. `lambda s: (s.forces[1].stiffness, s.forces[1].damping)`.
-    - `optimizer`: any `optax.GradientTransformation`; default `optax.lbfgs()` (its line search
-        gets the value function it needs).
+    - `optimizer`: [`jaxparticles.LBFGS`][] (the default, `LBFGS()`), or any
+        `optax.GradientTransformation` (a line search such as `optax.lbfgs()`'s gets the value
+        function it needs). `LBFGS` takes optax's L-BFGS directions with a line search whose
+        compiled step evaluates the loss at one place, so the step compiles about as fast as
+        one gradient of the loss; `optax.lbfgs()`'s step holds three copies of it.
     - `steps`: optimiser steps.
     - `positive`: if `True` (default), every trained leaf is kept positive: the optimiser works
         on `log` of each (stiffness, damping, masses are positive; steps are relative to their
@@ -105,7 +108,7 @@ def fit(loss_fn: Callable, model, where: Callable, optimizer=None, steps: int = 
     finite. A first-order optimiser has no such recourse: its loss turns NaN. The `losses` are
     those of the accepted iterates.
     """
-    optimizer = _default_optimizer() if optimizer is None else optimizer
+    optimizer = LBFGS() if optimizer is None else optimizer
     if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
         raise ValueError(f"fit: steps must be a positive integer, got {steps!r}")
     if not (isinstance(rtol, (int, float)) and 0 <= rtol < 1):
@@ -225,13 +228,6 @@ def _resume(path, theta, state, spec, to_model, steps):
     return saved["theta"], saved["state"], losses, history
 
 
-@functools.cache
-def _default_optimizer() -> optax.GradientTransformation:
-    # One instance, so that the compiled step (keyed on the optimizer's functions) is shared
-    # by every fit with the default.
-    return optax.lbfgs()
-
-
 def _to_model(theta, static, positive: bool):
     return eqx.combine(jtu.tree_map(jnp.exp, theta) if positive else theta, static)
 
@@ -244,7 +240,10 @@ def _step(loss_fn, optimizer, positive, static, th, state):
     `freeze_zeros`), so fits that repeat them (another start, a refit) reuse the program."""
     static = thaw_zeros(static)
     objective = lambda t: loss_fn(_to_model(t, static, positive))
-    if _stores_value(state):  # a line search (L-BFGS): reuse the value and gradient it found
+    if isinstance(optimizer, LBFGS):  # the loss evaluated at one place in the program
+        new_th, new_state, value, count = optimizer.step(_finite_value_and_grad(objective), th, state)
+        return _like(new_th, th), _like(new_state, state), value, count
+    if _stores_value(state):  # an optax line search: reuse the value and gradient it found
         objective = _outside_where_not_finite(objective)
         value, grad = optax.value_and_grad_from_state(objective)(th, state=state)
     else:  # a first-order optimiser (Adam, SGD, ...)
@@ -254,15 +253,13 @@ def _step(loss_fn, optimizer, positive, static, th, state):
     return _like(optax.apply_updates(th, updates), th), _like(new_state, state), value, _evaluations(new_state)
 
 
-def _outside_where_not_finite(objective: Callable) -> Callable:
-    """`objective`, with an infinite value and a zero gradient wherever its value or any entry
-    of its gradient is not finite.
+def _finite_value_and_grad(objective: Callable) -> Callable:
+    """`jax.value_and_grad(objective)`, with an infinite value and a zero gradient wherever its
+    value or any entry of its gradient is not finite.
 
     A line search treats an infinite value as a point outside the domain and shortens its step;
     a finite value with an infinite or NaN gradient (a trajectory on the edge of blowing up)
-    would otherwise be accepted and turn the next search direction into NaN. Differentiating
-    the guarded objective evaluates `objective`'s value and gradient once, as
-    `jax.value_and_grad` would.
+    would otherwise be accepted and turn the next search direction into NaN.
     """
 
     def value_and_grad(th):
@@ -272,6 +269,15 @@ def _outside_where_not_finite(objective: Callable) -> Callable:
             finite = finite & jnp.all(jnp.isfinite(g))
         value = jnp.where(finite, value, jnp.inf)
         return value, jtu.tree_map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grad)
+
+    return value_and_grad
+
+
+def _outside_where_not_finite(objective: Callable) -> Callable:
+    """`objective` with `_finite_value_and_grad`'s guard, for an optax line search that
+    differentiates the value function it is given: differentiating it evaluates `objective`'s
+    value and gradient once, as `jax.value_and_grad` would."""
+    value_and_grad = _finite_value_and_grad(objective)
 
     @jax.custom_vjp
     def guarded(th):

@@ -114,6 +114,62 @@ def test_line_search_treats_non_finite_losses_and_gradients_as_outside_the_domai
         np.testing.assert_allclose(losses[-1], 49.0, rtol=1e-5)
 
 
+def _rosenbrock(x):
+    return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+
+
+def test_lbfgs_steps_meet_the_strong_wolfe_conditions_with_one_evaluation_site(x64):
+    # Rosenbrock's function in 6 dimensions (minimum 0 at (1, ..., 1); Nocedal & Wright's test
+    # function) from (-1.2, 1, -1.2, ...) by jp.LBFGS steps. Every step p either meets both strong
+    # Wolfe conditions (Nocedal & Wright eq. 3.7), sufficient decrease f(x + p) <= f(x) + c1 ∇f(x)·p
+    # (or Hager & Zhang's approximate form near the minimum, f(x + p) <= f(x) + ε|f(x)|) and small
+    # curvature |∇f(x + p)·p| <= c2 |∇f(x)·p|, or stays where it is. The evaluations a
+    # step reports are the loss's calls (counted by a callback in it). The step program holds one
+    # call of the loss; optax.lbfgs's update holds two (both branches of its zoom line search's
+    # conditional), and a fit's step with it a third (the first step's evaluation).
+    calls = []
+
+    def loss(x):
+        jax.debug.callback(lambda: calls.append(1))
+        return _rosenbrock(x)
+
+    opt = jp.LBFGS()
+    step = jax.jit(lambda x, state: opt.step(jax.value_and_grad(loss), x, state))
+    x = jnp.tile(jnp.array([-1.2, 1.0]), 3)
+    state = opt.init(x)
+    jaxpr = str(jax.make_jaxpr(step)(x, state))
+    optax_jaxpr = str(jax.make_jaxpr(lambda x: optax.lbfgs().update(
+        x, optax.lbfgs().init(x), x, value=jnp.inf, grad=x, value_fn=loss))(x))
+    assert jaxpr.count("debug_callback[") == 1 and optax_jaxpr.count("debug_callback[") == 2
+    evaluations = 0
+    for k in range(200):
+        g0 = state.grad
+        new, state, f0, count = step(x, state)
+        evaluations += int(count)
+        jax.block_until_ready(new)
+        if k == 0:
+            g0 = jax.grad(_rosenbrock)(x)
+        p = new - x
+        f1, g1 = float(state.value), state.grad
+        if np.any(np.asarray(p) != 0):
+            assert f1 <= float(f0) + max(opt.slope_rtol * float(g0 @ p), opt.approx_rtol * abs(float(f0)))
+            assert abs(float(g1 @ p)) <= opt.curv_rtol * abs(float(g0 @ p))
+        x = new
+        if f1 < 1e-20:
+            break
+    assert len(calls) == evaluations
+    np.testing.assert_allclose(np.asarray(x), np.ones(6), atol=1e-9)
+
+
+def test_lbfgs_options_out_of_range_are_value_errors():
+    for kwargs, match in (({"memory_size": 0}, "memory_size must be a positive integer"),
+                          ({"max_linesearch_steps": 2.5}, "max_linesearch_steps must be a positive integer"),
+                          ({"slope_rtol": 0.9, "curv_rtol": 0.5}, "need 0 < slope_rtol < curv_rtol < 1"),
+                          ({"approx_rtol": -1e-6}, r"approx_rtol must be a number in \[0, 1\)")):
+        with pytest.raises(ValueError, match=match):
+            jp.LBFGS(**kwargs)
+
+
 def test_training_an_integer_leaf_is_a_value_error_saying_so():
     # The springs' pair indices are integers: no gradient reaches them, no optimiser steps them.
     p, system = jp.scenes.rope(n=4)
