@@ -4,6 +4,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 @jax.custom_jvp
@@ -49,6 +50,27 @@ def safe_unit(a, axis=-1):
     # (The inverse norm without keepdims, then expanded: the same expression as in `safe_norm`,
     # so XLA computes it once for a spring's length and direction.)
     return a * jnp.expand_dims(_inverse_norm(jnp.sum(a * a, axis=axis)), axis)
+
+
+# The Levi-Civita symbol: (a x b)_i = eps_ijk a_j b_k.
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def cross(a, b):
+    r"""The cross product $(a \times b)_i = \varepsilon_{ijk} a_j b_k$ of 3-vectors `a`, `b`
+    `(..., 3)` (broadcast against each other), as a contraction with the Levi-Civita symbol.
+
+    The value is `jnp.cross`'s (up to rounding). Its derivatives of every order are contractions
+    with the same constant, one `dot_general` each, where `jnp.cross`'s component slices
+    differentiate into chains of pads, slices and sums. A bending energy is differentiated up to
+    three times (its force, its Hessian in implicit steps, and that Hessian's pullback in
+    gradients), and its programs are smaller for it: XLA compiles the reverse-mode gradient
+    through a draped 4 x 4 bending cloth's implicit steps in about two thirds of the time, and
+    a cloth's steps run as fast. (Self-collision keeps `jnp.cross`: its many candidate pairs'
+    Hessian products run faster with the slices, which XLA fuses.)"""
+    return jnp.einsum("ijk,...j,...k->...i", jnp.asarray(_LEVI_CIVITA, jnp.result_type(a, b)), a, b)
 
 
 # jaxlib's CPU LAPACK kernels (0.10) split a batch of matrices over XLA's intra-op thread pool

@@ -103,6 +103,34 @@ def test_the_dihedral_angle_is_signed_and_the_rest_angle_is_kept(x64):
     assert float(_energy(bending, x)) > 0.1
 
 
+def test_the_hinges_cross_product_and_its_derivatives_are_the_closed_forms(x64):
+    # The bending angle's cross product (a contraction with the Levi-Civita symbol): its value is
+    # numpy's, its Jacobians are the skew matrices d(a x b)/da = -[b]x and d(a x b)/db = [a]x,
+    # its mixed second derivative is the symbol itself, and its third derivatives vanish; the
+    # implicit steps and their gradients differentiate it that often.
+    from jaxparticles._numerics import cross
+
+    a, b = np.random.default_rng(0).normal(size=(2, 5, 3))
+    skew = lambda w: np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    levi_civita = np.array([[[np.linalg.det(np.eye(3)[[i, j, k]]) for k in range(3)] for j in range(3)] for i in range(3)])
+
+    @jax.jit
+    @jax.vmap
+    def derivatives(a, b):
+        d_a, d_b = jax.jacfwd(cross, argnums=(0, 1))(a, b)
+        d_ab = jax.jacfwd(jax.jacrev(cross, argnums=0), argnums=1)(a, b)
+        d_aab = jax.jacfwd(jax.jacfwd(jax.jacrev(cross, argnums=0), argnums=1), argnums=0)(a, b)
+        return cross(a, b), d_a, d_b, d_ab, d_aab
+
+    value, d_a, d_b, d_ab, d_aab = derivatives(jnp.asarray(a), jnp.asarray(b))
+    np.testing.assert_allclose(value, np.cross(a, b), rtol=1e-14, atol=1e-15)
+    for n in range(5):
+        np.testing.assert_allclose(d_a[n], -skew(b[n]), atol=1e-15)
+        np.testing.assert_allclose(d_b[n], skew(a[n]), atol=1e-15)
+        np.testing.assert_allclose(d_ab[n], levi_civita, atol=1e-15)
+    np.testing.assert_array_equal(d_aab, 0.0)
+
+
 def test_a_collapsed_or_inverted_triangle_gives_finite_forces_and_gradients(x64):
     # All three vertices of a triangle at one point, and a triangle turned inside out: the
     # forces, and the gradient of a loss of them with respect to the stiffnesses, are finite.

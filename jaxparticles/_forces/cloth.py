@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._numerics import safe_norm, safe_unit
+from .._numerics import cross, safe_norm, safe_unit
 from .._validation import concrete
 from .constraint import AbstractRowBehaviour
 
@@ -62,10 +62,15 @@ def rest_frames(triangles, uv, owner: str):
     return inverse, 0.5 * np.abs(det)
 
 
+# The triangle's edges x1 - x0 and x2 - x0 as the columns of xs^T @ _EDGES.
+_EDGES = np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]])
+
+
 def _material_directions(inverse, xs):
-    """`w` `(d, 2)`: the world-space images of the rest-space u and v directions."""
-    dx = jnp.stack([xs[1] - xs[0], xs[2] - xs[0]], axis=-1)  # (d, 2)
-    return dx @ inverse
+    """`w` `(d, 2)`: the world-space images of the rest-space u and v directions, one
+    contraction of the vertices `xs` `(3, d)` with a constant (as `_numerics.cross`: every
+    derivative is a contraction too, not the pads and slices of row differences)."""
+    return jnp.einsum("kd,ke->de", xs, jnp.asarray(_EDGES, xs.dtype) @ inverse)
 
 
 class StretchCondition(AbstractRowBehaviour):
@@ -161,9 +166,9 @@ def dihedral_angle(xs):
     Marino & Fedkiw, SCA 2003). The normals need no normalising (`atan2` is invariant to both
     arguments' common scale); finite, with finite derivatives, where a triangle collapses."""
     e = xs[1] - xs[0]
-    n1 = jnp.cross(e, xs[2] - xs[0])
-    n2 = jnp.cross(xs[3] - xs[0], e)
-    return _safe_atan2(jnp.dot(jnp.cross(n1, n2), safe_unit(e)), jnp.dot(n1, n2))
+    n1 = cross(e, xs[2] - xs[0])
+    n2 = cross(xs[3] - xs[0], e)
+    return _safe_atan2(jnp.dot(cross(n1, n2), safe_unit(e)), jnp.dot(n1, n2))
 
 
 # The rest angles of many hinges `(E, 4, 3)` -> `(E,)`, in one compiled program (op by op, each
