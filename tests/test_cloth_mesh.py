@@ -131,6 +131,32 @@ def test_the_hinges_cross_product_and_its_derivatives_are_the_closed_forms(x64):
     np.testing.assert_array_equal(d_aab, 0.0)
 
 
+def test_bending_derivatives_on_a_millimetre_mesh_in_float32_are_float64s():
+    # A 10 cm cloth of 32 x 32 vertices (3.2 mm apart, each moved up to about a millimetre at
+    # random): the hinges' normals are ~1e-5 m^2, so atan2's arguments, undivided, would be
+    # ~1e-10 and the squares and cubes of their squared norm that its derivatives divide by
+    # would underflow float32 (NaN Hessian products). The bending energy's force, its Hessian
+    # product (implicit steps) and the gradient of v.H v (their pullbacks) in float32 are the
+    # float64 values at the same positions, to float32's precision.
+    rng = np.random.default_rng(0)
+    p, system = jp.scenes.cloth_mesh(32, 32, size=0.1, bend=1e-3)
+    x = np.asarray(p.x) + 1e-3 * rng.normal(size=p.x.shape).astype(np.float32)
+    v = rng.normal(size=x.shape)
+
+    def derivatives(bending, x, v):
+        energy = lambda x: bending.potential_energy(x, None, 0.0)
+        product = lambda x: jax.jvp(jax.grad(energy), (x,), (v,))[1]
+        return -jax.grad(energy)(x), product(x), jax.grad(lambda x: jnp.vdot(v, product(x)))(x)
+
+    single = eqx.filter_jit(derivatives)(system.forces[4], jnp.asarray(x), jnp.asarray(v, jnp.float32))
+    with jax.enable_x64(True):
+        _, system64 = jp.scenes.cloth_mesh(32, 32, size=0.1, bend=1e-3)
+        double = eqx.filter_jit(derivatives)(system64.forces[4], jnp.asarray(x, jnp.float64), jnp.asarray(v))
+    for a, b in zip(single, double):
+        assert a.dtype == jnp.float32 and b.dtype == jnp.float64
+        np.testing.assert_allclose(a, b, atol=1e-5 * np.max(np.abs(np.asarray(b))))
+
+
 def test_a_collapsed_or_inverted_triangle_gives_finite_forces_and_gradients(x64):
     # All three vertices of a triangle at one point, and a triangle turned inside out: the
     # forces, and the gradient of a loss of them with respect to the stiffnesses, are finite.

@@ -163,12 +163,22 @@ def dihedral_angle(xs):
     opposite vertices $x_2$, $x_3$): 0 when the two triangles are coplanar (unfolded), from
     $\sin\theta = (\hat n_1 \times \hat n_2) \cdot \hat e$ and $\cos\theta = \hat n_1 \cdot \hat n_2$
     with $n_1 = e \times (x_2 - x_0)$, $n_2 = (x_3 - x_0) \times e$, $e = x_1 - x_0$ (Bridson,
-    Marino & Fedkiw, SCA 2003). The normals need no normalising (`atan2` is invariant to both
-    arguments' common scale); finite, with finite derivatives, where a triangle collapses."""
+    Marino & Fedkiw, SCA 2003). Finite, with finite derivatives, where a triangle collapses.
+
+    `atan2` is invariant to its arguments' common scale, so the normals are not normalised:
+    both arguments are $|n_1||n_2| = |e|^2 h_1 h_2$ (the triangles' heights $h$ over the edge)
+    times $(\sin\theta, \cos\theta)$, and are divided by $|e|^4$ to the shape's ratio
+    $h_1 h_2 / |e|^2$, independent of the mesh's size. The derivatives of `atan2` divide by
+    the square of its arguments' squared norm (their second) and its cube (their third), which
+    for millimetre triangles in metres, undivided, would underflow float32."""
     e = xs[1] - xs[0]
     n1 = cross(e, xs[2] - xs[0])
     n2 = cross(xs[3] - xs[0], e)
-    return _safe_atan2(jnp.dot(cross(n1, n2), safe_unit(e)), jnp.dot(n1, n2))
+    ee = jnp.dot(e, e)
+    ok = ee > jnp.sqrt(jnp.finfo(ee.dtype).tiny)  # (so that 1 / |e|^4 is finite; else collapsed: 0)
+    inverse = jnp.where(ok, 1.0 / jnp.where(ok, ee, 1.0), 0.0)  # 1 / |e|^2
+    scale = inverse * inverse
+    return _safe_atan2(scale * jnp.dot(cross(n1, n2), safe_unit(e)), scale * jnp.dot(n1, n2))
 
 
 # The rest angles of many hinges `(E, 4, 3)` -> `(E,)`, in one compiled program (op by op, each
