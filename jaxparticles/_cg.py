@@ -213,8 +213,13 @@ class ConjugateGradient(lx.AbstractLinearSolver):
         # is singular on the residual, a breakdown too.
         out_of_steps = (steps >= self.max_steps) & unconverged(s)
         broke = broke | (~out_of_steps & residual_large(s))
+        # A NaN or inf in the right-hand side, the operator's products or the preconditioner's
+        # stops the loop at once (no comparison with a NaN holds), `y` at its start: it leaves
+        # the residual or r·Pr non-finite, and is reported, never returned as a converged zero.
+        nonfinite = ~(jnp.isfinite(_dot(s[2], s[2])) & jnp.isfinite(s[4]))
         result = lx.RESULTS.where(broke, lx.RESULTS.breakdown,
                                   lx.RESULTS.where(out_of_steps, lx.RESULTS.max_steps_reached, lx.RESULTS.successful))
+        result = lx.RESULTS.where(nonfinite, lx.RESULTS.nonfinite_input, result)
         return jax.tree.map(lambda y: y * scale, y), result, {"num_steps": steps, "max_steps": self.max_steps}
 
     def transpose(self, state, options):

@@ -40,7 +40,8 @@ _HINTS = {
     "adaptive stepsize_controller so that diverging steps are retried smaller.",
     "breakdown": "a linear solve broke down or did not converge: in jaxparticles.ImplicitEuler/ImplicitMidpoint, "
     "the conjugate gradients on the step's matrix M + theta h D + theta^2 h^2 K (max_cg_steps= iterations). "
-    "Use a smaller dt, or a larger max_cg_steps= or looser rtol=/atol=.",
+    "Use a smaller dt, or a larger max_cg_steps= or looser rtol=/atol=. (They also stop at a NaN or inf in "
+    "that matrix or the step's right-hand side: a force whose Hessian is not finite at the state.)",
 }
 # Added to the breakdown hint for a system whose linearisation takes an energy's Hessian as it is.
 INDEFINITE = (" The likely cause: conjugate gradients need a positive definite matrix, and the Hessians of "

@@ -126,14 +126,24 @@ def test_the_breakdown_test_does_not_depend_on_the_preconditioners_scale(dtype, 
     assert max(steps) - min(steps) <= 1
 
 
-@pytest.mark.parametrize("case", ["indefinite", "out of steps", "singular preconditioner"])
+@pytest.mark.parametrize("case", ["indefinite", "out of steps", "singular preconditioner", "nan in the matrix",
+                                  "nan in the right-hand side", "nan in the preconditioner"])
 def test_a_failed_solve_is_reported_never_returned_as_converged(case):
     # An operator tagged positive semi-definite that is not (p·Ap < 0 on its first direction)
     # breaks down, as does a preconditioner that is zero on the residual; a well-posed system
-    # given too few steps runs out of them. All come back as failures with finite values,
-    # never as a successful solve.
+    # given too few steps runs out of them; a NaN in the matrix, the right-hand side or the
+    # preconditioner is non-finite input (it stops the iterations at their start: not a
+    # converged zero). All come back as failures with finite values, never as a successful solve.
     A, b = map(jnp.asarray, _spd(40, 4))
-    if case == "indefinite":
+    if case.startswith("nan"):
+        options, max_steps, expected = {"preconditioner": _jacobi(A)}, 100, lx.RESULTS.nonfinite_input
+        if case == "nan in the matrix":
+            A = A.at[3, 5].set(jnp.nan).at[5, 3].set(jnp.nan)
+        elif case == "nan in the right-hand side":
+            b = b.at[7].set(jnp.nan)
+        else:
+            options = {"preconditioner": _jacobi(A.at[7, 7].set(jnp.nan))}
+    elif case == "indefinite":
         A = A - 2 * jnp.max(jnp.linalg.eigvalsh(A)) * jnp.eye(40)
         options, max_steps, expected = {}, 100, lx.RESULTS.breakdown
     elif case == "singular preconditioner":  # zero on half the residual: r·Pr = 0 with r != 0
@@ -147,7 +157,7 @@ def test_a_failed_solve_is_reported_never_returned_as_converged(case):
                                                throw=False))(A, b)
     assert sol.result == expected
     assert bool(jnp.all(jnp.isfinite(sol.value)))
-    with pytest.raises(Exception, match="breakdown|maximum number of solver steps"):
+    with pytest.raises(Exception, match="breakdown|maximum number of solver steps|non-finite"):
         jax.block_until_ready(lx.linear_solve(lx.MatrixLinearOperator(A, PSD), b, solver, options=options))
 
 

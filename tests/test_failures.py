@@ -144,3 +144,19 @@ def test_bad_choices_of_contact_model_and_rebuilding_raise_value_errors_naming_t
     for build, field in cases:
         with pytest.raises(ValueError, match=field):
             build()
+
+
+def test_an_implicit_step_whose_matrix_is_not_finite_fails_and_says_why():
+    # U = sum |x_i|^1.5 over the coordinates: its force is finite everywhere (0 at the origin),
+    # its Hessian 0.75 |x|^-1/2 is not (inf * 0 = NaN in its products at the origin). With a
+    # particle starting there, the first implicit step's matrix and right-hand side are not
+    # finite: the conjugate gradients stop at their start, and the step fails with a message
+    # naming the cause, never a step of zero velocity change reported as a success (the other
+    # particle, under gravity and a finite force, would not move either).
+    system = jp.System([jp.Gravity(G), jp.Potential(lambda x, t: jnp.sum(jnp.abs(x) ** 1.5))])
+    p = jp.Particles(jnp.array([[0.0, 0.0], [0.3, 0.2]]))
+    assert bool(jnp.all(jnp.isfinite(system.force(p))))
+    traj = jp.simulate(system, p, t1=0.1, dt=0.05, solver=jp.ImplicitEuler(), throw=False)
+    assert not bool(traj.succeeded)
+    assert traj.result == diffrax.RESULTS.breakdown
+    assert "NaN or inf in that matrix" in traj.message
