@@ -53,6 +53,48 @@ def _sheet(n=5, size=0.4):
     return x, tri
 
 
+def test_distance_derivatives_between_millimetre_elements_in_float32_are_float64s():
+    # Triangles and segments of about 3 mm (points up to 2 mm from them; segment pairs at 1 to
+    # 0.03 rad): the derivatives an implicit step and its gradient take of each distance (its
+    # gradient, Hessian product and the gradient of v.H v) divide by powers of the squared
+    # normal and of |d1|^2 |d2|^2 - (d1.d2)^2 up to the fourth, ~1e-40 in square metres here.
+    # Computed in the elements' own length units, in float32 they are float64's at the same
+    # positions, to float32's precision, and finite.
+    rng = np.random.default_rng(0)
+    scale = 3e-3
+    tri = rng.normal(size=(12, 3, 3)) * scale * np.array([1.0, 1.0, 0.2])
+    pts = tri.mean(axis=1) + rng.normal(size=(12, 3)) * scale * np.array([0.7, 0.7, 0.3])
+    segments = []
+    for angle in (1.0, 0.3, 0.1, 0.03):
+        for _ in range(3):
+            a, d1, side, offset = rng.normal(size=(4, 3))
+            d1 /= np.linalg.norm(d1)
+            perp = np.cross(d1, side) / np.linalg.norm(np.cross(d1, side))
+            d2 = np.cos(angle) * d1 + np.sin(angle) * perp
+            c = scale * (a + 0.5 * offset)
+            segments.append([scale * a, scale * (a + d1), c, c + scale * d2])
+    cases = {"point-triangle": (np.concatenate([pts[:, None], tri], axis=1), point_triangle_distance),
+             "segments": (np.asarray(segments), segment_distance)}
+    for name, (z, distance) in cases.items():
+        v = rng.normal(size=z.shape)
+
+        @jax.jit
+        @jax.vmap
+        def derivatives(z, v):
+            grad = lambda z: jax.grad(lambda z: distance(*z))(z)
+            product = lambda z: jax.jvp(grad, (z,), (v,))[1]
+            return grad(z), product(z), jax.grad(lambda z: jnp.vdot(v, product(z)))(z)
+
+        single = derivatives(jnp.asarray(z, jnp.float32), jnp.asarray(v, jnp.float32))
+        with jax.enable_x64(True):
+            double = [np.asarray(d) for d in derivatives(jnp.asarray(z), jnp.asarray(v))]
+        for order, a, b, rtol in zip(("gradient", "Hessian product", "third"), single, double, (1e-5, 1e-4, 1e-3)):
+            a, b = np.asarray(a).reshape(len(z), -1), b.reshape(len(z), -1)
+            assert np.all(np.isfinite(a)), (name, order)
+            largest = np.max(np.abs(b), axis=1, keepdims=True)
+            assert np.all(np.abs(a - b) <= rtol * largest), (name, order, np.max(np.abs(a - b) / largest))
+
+
 def test_the_energy_is_the_sum_over_every_non_adjacent_pair_within_the_thickness(x64):
     # The candidates from the neighbour list (triangles and edges listed under their first
     # vertex) against brute force over every vertex-triangle and edge-edge pair that shares no

@@ -36,7 +36,7 @@ from jaxtyping import Array, Float, Int
 
 from .. import _hessian
 from .._neighbors import NeighborList
-from .._numerics import safe_norm
+from .._numerics import _inverse_norm, safe_norm
 from .._validation import as_float
 from .base import AbstractPotential
 from .cloth import mesh_edges
@@ -68,7 +68,11 @@ def point_triangle_distance(p, a, b, c):
     """Distance (m) from point `p` to the triangle `abc` (each `(3,)`): to the plane where `p`
     projects inside it, else to the nearest edge. Finite, with finite gradients, for a
     collapsed triangle and for `p` on it."""
-    n = jnp.cross(b - a, c - a)
+    # The normal in units of L = sqrt(|b - a|^2 + |c - a|^2) (the projection is invariant to
+    # its scale): the derivatives of 1 / |n|^2 divide by its powers up to the fourth, which
+    # for millimetre triangles in metres would overflow float32.
+    inverse = _inverse_norm(jnp.sum((b - a) ** 2) + jnp.sum((c - a) ** 2))  # 1 / L, and 0 for a point
+    n = jnp.cross((b - a) * inverse, (c - a) * inverse)
     nn = jnp.sum(n * n)
     safe = jnp.where(nn > 0, nn, 1.0)
     q = p - (jnp.sum((p - a) * n) / safe) * n  # projection onto the plane
@@ -84,8 +88,13 @@ def segment_distance(a, b, c, d):
     the closest pair is interior to both, else from an end point to the other segment.
     Finite, with finite gradients, for parallel and for zero-length segments."""
     d1, d2, r = b - a, d - c, a - c
-    A, E, B = jnp.sum(d1 * d1), jnp.sum(d2 * d2), jnp.sum(d1 * d2)
-    C, F = jnp.sum(d1 * r), jnp.sum(d2 * r)
+    # The closest points' parameters s, t are ratios of products of four lengths: computed in
+    # units of L = sqrt(|d1|^2 + |d2|^2), so that their derivatives, which divide by `denom`'s
+    # powers up to the fourth, stay within float32's range for millimetre edges in metres.
+    inverse = _inverse_norm(jnp.sum(d1 * d1) + jnp.sum(d2 * d2))  # 1 / L, and 0 for two points
+    u1, u2, w = d1 * inverse, d2 * inverse, r * inverse
+    A, E, B = jnp.sum(u1 * u1), jnp.sum(u2 * u2), jnp.sum(u1 * u2)
+    C, F = jnp.sum(u1 * w), jnp.sum(u2 * w)
     denom = A * E - B * B
     regular = denom > 1e-6 * A * E
     safe = jnp.where(regular, denom, 1.0)
