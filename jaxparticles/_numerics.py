@@ -8,18 +8,18 @@ import numpy as np
 
 
 @jax.custom_jvp
-def _inverse_norm(sq):
+def inverse_norm(sq):
     """`1/sqrt(sq)`, and 0 where `sq = 0` (with derivative 0 there)."""
     positive = sq > 0
     return jnp.where(positive, jax.lax.rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-@_inverse_norm.defjvp
+@inverse_norm.defjvp
 def _inverse_norm_jvp(primals, tangents):
     # d(sq^-1/2) = -sq^-3/2 / 2 d(sq), as a product of the value (jax's own rule for rsqrt
     # divides by sq: a division per pair in every second derivative).
     (sq,), (sq_dot,) = primals, tangents
-    inverse = _inverse_norm(sq)
+    inverse = inverse_norm(sq)
     return inverse, -0.5 * inverse * inverse * inverse * sq_dot
 
 
@@ -34,14 +34,14 @@ def safe_norm(a, axis=-1, keepdims=False):
     derivatives finite too (a single `where` still propagates NaN through its cotangent).
     """
     sq = jnp.sum(a * a, axis=axis, keepdims=keepdims)
-    return sq * _inverse_norm(sq)
+    return sq * inverse_norm(sq)
 
 
 @safe_norm.defjvp
 def _safe_norm_jvp(axis, keepdims, primals, tangents):
     (a,), (a_dot,) = primals, tangents
     sq = jnp.sum(a * a, axis=axis, keepdims=keepdims)
-    inverse = _inverse_norm(sq)
+    inverse = inverse_norm(sq)
     return sq * inverse, jnp.sum(a * a_dot, axis=axis, keepdims=keepdims) * inverse
 
 
@@ -49,7 +49,7 @@ def safe_unit(a, axis=-1):
     r"""$a / |a|$ along `axis`, and 0 where `a = 0` (the direction is undefined there)."""
     # (The inverse norm without keepdims, then expanded: the same expression as in `safe_norm`,
     # so XLA computes it once for a spring's length and direction.)
-    return a * jnp.expand_dims(_inverse_norm(jnp.sum(a * a, axis=axis)), axis)
+    return a * jnp.expand_dims(inverse_norm(jnp.sum(a * a, axis=axis)), axis)
 
 
 # The Levi-Civita symbol: (a x b)_i = eps_ijk a_j b_k.

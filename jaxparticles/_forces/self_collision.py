@@ -36,7 +36,7 @@ from jaxtyping import Array, Float, Int
 
 from .. import _hessian
 from .._neighbors import NeighborList
-from .._numerics import _inverse_norm, safe_norm
+from .._numerics import inverse_norm, safe_norm
 from .._validation import as_float
 from .base import AbstractPotential
 from .cloth import mesh_edges
@@ -71,7 +71,7 @@ def point_triangle_distance(p, a, b, c):
     # The normal in units of L = sqrt(|b - a|^2 + |c - a|^2) (the projection is invariant to
     # its scale): the derivatives of 1 / |n|^2 divide by its powers up to the fourth, which
     # for millimetre triangles in metres would overflow float32.
-    inverse = _inverse_norm(jnp.sum((b - a) ** 2) + jnp.sum((c - a) ** 2))  # 1 / L, and 0 for a point
+    inverse = inverse_norm(jnp.sum((b - a) ** 2) + jnp.sum((c - a) ** 2))  # 1 / L, and 0 for a point
     n = jnp.cross((b - a) * inverse, (c - a) * inverse)
     nn = jnp.sum(n * n)
     safe = jnp.where(nn > 0, nn, 1.0)
@@ -91,7 +91,7 @@ def segment_distance(a, b, c, d):
     # The closest points' parameters s, t are ratios of products of four lengths: computed in
     # units of L = sqrt(|d1|^2 + |d2|^2), so that their derivatives, which divide by `denom`'s
     # powers up to the fourth, stay within float32's range for millimetre edges in metres.
-    inverse = _inverse_norm(jnp.sum(d1 * d1) + jnp.sum(d2 * d2))  # 1 / L, and 0 for two points
+    inverse = inverse_norm(jnp.sum(d1 * d1) + jnp.sum(d2 * d2))  # 1 / L, and 0 for two points
     u1, u2, w = d1 * inverse, d2 * inverse, r * inverse
     A, E, B = jnp.sum(u1 * u1), jnp.sum(u2 * u2), jnp.sum(u1 * u2)
     C, F = jnp.sum(u1 * w), jnp.sum(u2 * w)
