@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._numerics import cross, safe_norm, safe_unit
+from .._numerics import cross, inverse_norm, safe_norm, safe_unit
 from .._validation import concrete
 from .constraint import AbstractRowBehaviour
 
@@ -176,8 +176,7 @@ def dihedral_angle(xs):
     n2 = cross(xs[3] - xs[0], e)
     ee = jnp.dot(e, e)
     ok = ee > jnp.sqrt(jnp.finfo(ee.dtype).tiny)  # (so that 1 / |e|^4 is finite; else collapsed: 0)
-    inverse = jnp.where(ok, 1.0 / jnp.where(ok, ee, 1.0), 0.0)  # 1 / |e|^2
-    scale = inverse * inverse
+    scale = inverse_norm(jnp.where(ok, ee, 0.0)) ** 4
     return _safe_atan2(scale * jnp.dot(cross(n1, n2), safe_unit(e)), scale * jnp.dot(n1, n2))
 
 
