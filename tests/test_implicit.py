@@ -362,9 +362,10 @@ def _grid_cloth(nx, ny, k, layout="grid", shear=True, bend=True):
     return jp.scenes.cloth(nx, ny, mass=0.5, stiffness=k, damping=2.0, shear=shear, bend=bend, layout=layout)
 
 
-def _galerkin_check(system, m, mask, x, v, agg, rng):
-    """The coarse matrix of `system`'s step matrix at (x, v) against P^T S A S P, with A formed
-    column by column from its matrix-free product; restrict and prolong against P^T and P (P the
+def _galerkin_check(system, m, mask, x, v, aggs, rng):
+    """The coarse matrices of `system`'s step matrix at (x, v), one per aggregation of `aggs`,
+    against P^T S A S P, with A formed column by column from its matrix-free product (once, in
+    one program with every coarse matrix); restrict and prolong against P^T and P (P the
     aggregates' modes, `agg.basis()`, on each component)."""
     h = 1 / 60
     N, d = x.shape
@@ -378,45 +379,43 @@ def _galerkin_check(system, m, mask, x, v, agg, rng):
             return ((m[:, None] * z + h * lin.damping_mv(z) + h * h * lin.stiffness_mv(z)) * mask[:, None]).ravel()
 
         A = jax.vmap(step_matrix)(jnp.eye(N * d)).T
-        return A, coarse_matrix(lin, h, h * h, agg, m, mask, d)
+        return A, [coarse_matrix(lin, h, h * h, agg, m, mask, d) for agg in aggs]
 
-    A, coarse = map(np.asarray, both(x, v))
-    basis = agg.basis()
-    P = np.kron(basis, np.eye(d))
-    np.testing.assert_allclose(coarse, P.T @ A @ P, rtol=1e-12, atol=1e-12 * np.abs(A).max())
-    z = np.asarray(rng.normal(size=(basis.shape[1], d)))
-    # (with linear modes each node's value is a sum of products: rounding, not equality)
-    np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15,
-                               atol=1e-15 * np.abs(z).max())
-    np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12,
-                               atol=1e-14 * np.abs(x).max())
+    A, coarses = both(x, v)
+    A = np.asarray(A)
+    for agg, coarse in zip(aggs, coarses):
+        basis = agg.basis()
+        P = np.kron(basis, np.eye(d))
+        np.testing.assert_allclose(np.asarray(coarse), P.T @ A @ P, rtol=1e-12, atol=1e-12 * np.abs(A).max())
+        z = np.asarray(rng.normal(size=(basis.shape[1], d)))
+        # (with linear modes each node's value is a sum of products: rounding, not equality)
+        np.testing.assert_allclose(np.asarray(agg.prolong(jnp.asarray(z))).ravel(), P @ z.ravel(), rtol=1e-15,
+                                   atol=1e-15 * np.abs(z).max())
+        np.testing.assert_allclose(np.asarray(agg.restrict(x)).ravel(), P.T @ np.asarray(x).ravel(), rtol=1e-12,
+                                   atol=1e-14 * np.abs(x).max())
 
 
-@pytest.mark.parametrize("linear", [False, True])
-def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64, linear):
+def test_two_level_coarse_matrix_is_the_galerkin_product_of_the_step_matrix(x64):
     # A 20 x 12 grid cloth (blocks of 2 rows x 3 columns, 2 x 2 at the last column: 42
     # aggregates; with linear modes blocks of 2 x 4, 30 aggregates of 3 modes), pinned at two
     # corners, with extra springs between random particles (on the pair path), at a disturbed
-    # state (springs stretched and compressed, moving): the coarse matrix, summed over the
-    # grid's blocks for the grid families (bend springs two nodes long, as long as a block) and
-    # scattered for the other pairs, equals P^T S A S P, S the free particles and P the
-    # aggregates' prolongation.
+    # state (springs stretched and compressed, moving): the coarse matrix, with constant and
+    # with linear modes, summed over the grid's blocks for the grid families (bend springs two
+    # nodes long, as long as a block) and scattered for the other pairs, equals P^T S A S P, S
+    # the free particles and P the aggregates' prolongation.
     p, cloth = _grid_cloth(20, 12, 3e3)
     rng = np.random.default_rng(3)
     extra = jp.Springs(jnp.asarray(rng.choice(240, size=(30, 2), replace=False)), 500.0, 1.0, 0.3)
     system = jp.System([*cloth.forces, extra])
     x = p.x + 0.01 * jnp.asarray(rng.normal(size=p.x.shape))
     v = jnp.asarray(rng.normal(size=p.x.shape))
-    agg = Aggregation(cloth.forces[1].shape, linear)
-    if linear:
-        assert agg.counts == (6, 5) and agg.n_modes == 3 and agg.basis().shape == (240, 90)
-    else:
-        assert agg.n_groups == 42 and np.bincount(agg.groups()).tolist() == ([6] * 6 + [4]) * 6
-    _galerkin_check(system, p.m, jnp.asarray(p.free, x.dtype), x, v, agg, rng)
+    constant, linear = (Aggregation(cloth.forces[1].shape, mode) for mode in (False, True))
+    assert constant.n_groups == 42 and np.bincount(constant.groups()).tolist() == ([6] * 6 + [4]) * 6
+    assert linear.counts == (6, 5) and linear.n_modes == 3 and linear.basis().shape == (240, 90)
+    _galerkin_check(system, p.m, jnp.asarray(p.free, x.dtype), x, v, (constant, linear), rng)
 
 
-@pytest.mark.parametrize("linear", [False, True])
-def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64, linear):
+def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64):
     # A 9 x 7 x 6 soft-body lattice on the grid path (13 families: edges, face and body
     # diagonals, in all sign combinations), in blocks of 2 x 2 x 3 (3 x 4 x 3 = 36 aggregates,
     # uneven at the ends; with linear modes 2 x 3 x 3, 27 aggregates of 4 modes), with 20
@@ -427,9 +426,10 @@ def test_two_level_coarse_matrix_on_a_3d_lattice_is_the_galerkin_product(x64, li
     v = jnp.asarray(rng.normal(size=p.x.shape))
     mask = np.ones(len(x))
     mask[rng.choice(len(x), size=20, replace=False)] = 0.0
-    agg = Aggregation(system.forces[1].shape, linear)
-    assert agg.counts == ((3, 3, 3) if linear else (3, 4, 3)) and len(system.forces[1].offsets) == 13
-    _galerkin_check(system, p.m, jnp.asarray(mask), x, v, agg, rng)
+    constant, linear = (Aggregation(system.forces[1].shape, mode) for mode in (False, True))
+    assert constant.counts == (3, 4, 3) and linear.counts == (3, 3, 3) and len(system.forces[1].offsets) == 13
+    assert linear.n_modes == 4
+    _galerkin_check(system, p.m, jnp.asarray(mask), x, v, (constant, linear), rng)
 
 
 def test_two_level_preconditioner_leaves_the_steps_and_their_gradients_unchanged(x64, monkeypatch):
