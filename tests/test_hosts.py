@@ -15,8 +15,9 @@ _WORKER = textwrap.dedent("""
     import json, os, sys
     import jaxparticles as jp
     process_id, address, mode = int(sys.argv[1]), sys.argv[2], sys.argv[3]
-    # (failures are waited for: a short timeout keeps those tests short)
-    jp.initialize_hosts(address, num_processes=2, process_id=process_id, timeout=60 if mode == "map" else 8)
+    # (failures are waited for: a short timeout keeps those tests short; the processes of "die"
+    # start together and must both join before one of them dies)
+    jp.initialize_hosts(address, num_processes=2, process_id=process_id, timeout={"map": 60, "die": 8}.get(mode, 3))
     import equinox as eqx, jax, jax.numpy as jnp
     if mode == "die" and process_id == 1:
         os._exit(3)  # gone without a word, after joining
@@ -86,7 +87,7 @@ def test_processes_that_never_join_end_the_coordinator_in_bounded_time():
     procs = _start([0], "alone")
     ((_, err),), elapsed = _finish(procs, 120)
     assert procs[0].returncode != 0
-    assert "initialize_hosts: process 0 waits up to 8 s for 2 processes" in err and "DEADLINE_EXCEEDED" in err, err[-3000:]
+    assert "initialize_hosts: process 0 waits up to 3 s for 2 processes" in err and "DEADLINE_EXCEEDED" in err, err[-3000:]
 
 
 def test_a_process_that_dies_ends_the_other_with_an_error_in_bounded_time():
