@@ -193,7 +193,9 @@ class Uncertainty(eqx.Module):
 
         `which` is an index into `names` or a name. The two ends are found by the secant
         method started at the Wald interval's ends, so on a model linear in its parameters
-        the profile interval is the Wald interval. Returns a [`jaxparticles.Profile`][]
+        the profile interval is the Wald interval; each to within `1e-6` of the threshold, or
+        to a bracket `1e-5` standard errors wide where the refitted chi2's rounding is larger
+        (float32). Returns a [`jaxparticles.Profile`][]
         (`low`, `high` in the value's own units, and the points evaluated)."""
         j = self.names.index(which) if isinstance(which, str) else int(which)
         if not 0 <= j < len(self.names):
@@ -476,7 +478,15 @@ def _crossing(g: Callable, centre: float, start: float, points: dict, threshold:
     """The root of `g(t) = delta(t) - threshold` between `centre` (where `g = -threshold`) and
     beyond, on the side of `start`: `start` itself if `g` vanishes there (a linear model's
     Wald end), else regula falsi (Illinois) on a bracket widened from `start` by doublings.
-    Records `delta` at every point evaluated in `points`."""
+    Records `delta` at every point evaluated in `points`.
+
+    It stops where `|g| <= 1e-6 threshold`, or where the bracket is narrower than `1e-5` of
+    the Wald half-width's standard error, `|start - centre| / sqrt(threshold)`, returning the
+    end of the bracket whose `delta` is nearer the threshold. On a smooth profile `delta` is
+    then within about `2e-5 z` of it (`z = sqrt(threshold)`, the slope `2 z` per standard
+    error); in float32 a simulated `delta` carries rounding far above `1e-6 threshold`, and
+    the bracket's width is what ends the iterations, at a point known to `1e-5` of a
+    standard error.)"""
 
     def at(t):
         value = g(t)
@@ -496,9 +506,12 @@ def _crossing(g: Callable, centre: float, start: float, points: dict, threshold:
     if gb < 0:
         return float("inf") if b > centre else float("-inf")
     side = 0
+    xtol = 1e-5 * abs(start - centre) / np.sqrt(threshold)
     for _ in range(iterations):
         if abs(gb) <= 1e-6 * threshold:
             return b
+        if abs(b - a) <= xtol:
+            break
         c = b - gb * (b - a) / (gb - ga)
         gc = at(c)
         if not np.isfinite(gc):
@@ -515,4 +528,6 @@ def _crossing(g: Callable, centre: float, start: float, points: dict, threshold:
             side = -1
         if abs(gc) <= 1e-6 * threshold:
             return c
-    return b if abs(gb) < abs(ga) else a
+    # (the bracket's end whose own delta is nearer the threshold; Illinois halves the g it keeps)
+    off = lambda t: abs(points[t] - threshold) if np.isfinite(points[t]) else np.inf
+    return min((a, b), key=off)

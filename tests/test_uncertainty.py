@@ -57,6 +57,24 @@ def test_linear_model_estimate_covariance_wald_and_profile_are_the_closed_forms(
     assert unc.distance < 1e-6 and unc.undetermined == () and "model['a']" in unc.report()
 
 
+def test_a_float32_profile_ends_within_a_small_fraction_of_a_standard_error_in_few_refits():
+    # In float32 the refitted chi2 carries rounding above 1e-6 of the threshold, so its root
+    # cannot be resolved that finely: the search ends on the bracket's width (1e-5 standard
+    # errors), at the Wald end of this linear model, after a few refits, not its whole budget.
+    x, y = jnp.asarray(X, jnp.float32), jnp.asarray(Y, jnp.float32)
+    linear = lambda m: x @ jnp.concatenate([jnp.atleast_1d(m["a"]), m["b"]]) - y  # (`_linear` in float32)
+    where = lambda m: (m["a"], m["b"])
+    fit = jp.fit_least_squares(linear, {"a": jnp.asarray(0.0), "b": jnp.zeros(2)}, where, positive=False)
+    unc = jp.uncertainty(linear, fit.model, where, positive=False)
+    assert fit.model["b"].dtype == jnp.float32
+    exact, ssr, *_ = np.linalg.lstsq(X, Y, rcond=None)
+    se = np.sqrt(ssr[0] / (40 - 3) * np.linalg.inv(X.T @ X)[0, 0])
+    z = NormalDist().inv_cdf(0.975)
+    prof = unc.profile(0, 0.95)
+    np.testing.assert_allclose([prof.low, prof.high], [exact[0] - z * se, exact[0] + z * se], atol=1e-4 * se)
+    assert len(prof.values) <= 30  # the centre and each side's refits
+
+
 # -- a simulated pendulum spring: jp against dense jacfwd, finite differences and scipy -----------
 
 DT, T1, SIGMA = 2e-3, 1.0, 2e-3
