@@ -480,13 +480,13 @@ def _crossing(g: Callable, centre: float, start: float, points: dict, threshold:
     Wald end), else regula falsi (Illinois) on a bracket widened from `start` by doublings.
     Records `delta` at every point evaluated in `points`.
 
-    It stops where `|g| <= 1e-6 threshold`, or where the bracket is narrower than `1e-5` of
-    the Wald half-width's standard error, `|start - centre| / sqrt(threshold)`, returning the
-    end of the bracket whose `delta` is nearer the threshold. On a smooth profile `delta` is
-    then within about `2e-5 z` of it (`z = sqrt(threshold)`, the slope `2 z` per standard
-    error); in float32 a simulated `delta` carries rounding far above `1e-6 threshold`, and
-    the bracket's width is what ends the iterations, at a point known to `1e-5` of a
-    standard error.)"""
+    It stops where `|g| <= 1e-6 threshold`, or where the bracket is narrower than `1e-5`
+    standard errors (the standard error `|start - centre| / z`, `z = sqrt(threshold)`),
+    returning the end of the bracket whose `delta` is nearer the threshold. On a smooth
+    profile `delta` is then within about `2e-5 z` of it (its slope is about `2 z` per
+    standard error there). In float32 a simulated `delta` carries rounding far above
+    `1e-6 threshold`: the bracket's width is what ends the iterations, at a point known to
+    `1e-5` of a standard error."""
 
     def at(t):
         value = g(t)
