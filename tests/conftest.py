@@ -33,10 +33,12 @@ def x64():
 
 
 # --- Where the suite's time goes (opt-in): JAXPARTICLES_TEST_TIMES=DIR writes, per xdist worker,
-# one JSON line per test with its wall time split into tracing, lowering and XLA compilation.
+# one JSON line per test with its wall time split into tracing, lowering and XLA compilation, and
+# the worker's peak memory so far (MiB).
 _TIMES_DIR = os.environ.get("JAXPARTICLES_TEST_TIMES")
 if _TIMES_DIR:
     import json
+    import resource
     import time
 
     _events = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "compiles": 0}
@@ -65,8 +67,10 @@ if _TIMES_DIR:
         start = time.perf_counter()
         yield
         row = {k: _events[k] - before[k] for k in _events}
-        row.update(test=item.nodeid, wall=time.perf_counter() - start, programs=list(_programs))
+        row.update(test=item.nodeid, wall=time.perf_counter() - start, programs=list(_programs),
+                   peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         pathlib.Path(_TIMES_DIR).mkdir(parents=True, exist_ok=True)
         with open(pathlib.Path(_TIMES_DIR) / f"{worker}.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
+
