@@ -14,6 +14,7 @@ the tracing column may count some time twice.
 
 Each compilation's time is recorded too (`programs`: the program's name and its seconds), and
 summarised by size: how many programs compiled in under 0.05 s, 0.05-0.2 s, ..., and their total.
+So is each worker's peak memory (`peak_rss_mib`), printed per worker.
 """
 
 import argparse
@@ -40,6 +41,12 @@ def main(argv=None):
     print(f"{len(rows)} tests, {wall:.0f} worker-seconds: "
           + ", ".join(f"{k} {total(rows, k):.0f} s ({100 * total(rows, k) / wall:.0f} %)" for k in COLUMNS[1:])
           + f", {total(rows, 'compiles')} compilations\n")
+    peaks = collections.defaultdict(float)
+    for path in sorted(pathlib.Path(args.directory).glob("*.jsonl")):
+        for line in open(path):
+            peaks[path.stem] = max(peaks[path.stem], json.loads(line).get("peak_rss_mib", 0.0))
+    if any(peaks.values()):
+        print("peak memory: " + ", ".join(f"{w} {mib / 1024:.2f} GiB" for w, mib in peaks.items()) + "\n")
     by_file = collections.defaultdict(list)
     for r in rows:
         by_file[r["test"].split("::")[0]].append(r)
