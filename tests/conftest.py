@@ -73,4 +73,3 @@ if _TIMES_DIR:
         pathlib.Path(_TIMES_DIR).mkdir(parents=True, exist_ok=True)
         with open(pathlib.Path(_TIMES_DIR) / f"{worker}.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
-
