@@ -73,3 +73,17 @@ if _TIMES_DIR:
         pathlib.Path(_TIMES_DIR).mkdir(parents=True, exist_ok=True)
         with open(pathlib.Path(_TIMES_DIR) / f"{worker}.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
+
+
+# --- The tests of one file rarely compile a program that another file compiles (sending each file
+# to one worker compiles as many programs as spreading its tests: `docs/benchmarks.md`), so
+# JAX's caches of traces and compiled programs are emptied where a worker moves on to another
+# file. Kept, they hold several GiB per worker by the end of a run (millions of Python objects,
+# which every full garbage collection walks). JAXPARTICLES_TEST_KEEP_CACHES=1 keeps them.
+_KEEP_CACHES = os.environ.get("JAXPARTICLES_TEST_KEEP_CACHES") == "1"
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item, nextitem):
+    if not _KEEP_CACHES and (nextitem is None or nextitem.module is not item.module):
+        jax.clear_caches()
