@@ -26,8 +26,10 @@ COLUMNS = ("wall", "trace", "lower", "compile")
 
 
 def load(directory):
-    """The rows of every worker's file in `directory`: dicts with the test's id and its times."""
-    return [json.loads(line) for path in sorted(pathlib.Path(directory).glob("*.jsonl")) for line in open(path)]
+    """The rows of every worker's file in `directory`: dicts with the test's id, its times and
+    the worker (the file's name)."""
+    return [{**json.loads(line), "worker": path.stem}
+            for path in sorted(pathlib.Path(directory).glob("*.jsonl")) for line in open(path)]
 
 
 def main(argv=None):
@@ -42,9 +44,8 @@ def main(argv=None):
           + ", ".join(f"{k} {total(rows, k):.0f} s ({100 * total(rows, k) / wall:.0f} %)" for k in COLUMNS[1:])
           + f", {total(rows, 'compiles')} compilations\n")
     peaks = collections.defaultdict(float)
-    for path in sorted(pathlib.Path(args.directory).glob("*.jsonl")):
-        for line in open(path):
-            peaks[path.stem] = max(peaks[path.stem], json.loads(line).get("peak_rss_mib", 0.0))
+    for r in rows:
+        peaks[r["worker"]] = max(peaks[r["worker"]], r.get("peak_rss_mib", 0.0))
     if any(peaks.values()):
         print("peak memory: " + ", ".join(f"{w} {mib / 1024:.2f} GiB" for w, mib in peaks.items()) + "\n")
     by_file = collections.defaultdict(list)

@@ -66,10 +66,9 @@ def cross(a, b):
     with the same constant, one `dot_general` each, where `jnp.cross`'s component slices
     differentiate into chains of pads, slices and sums. A bending energy is differentiated up to
     three times (its force, its Hessian in implicit steps, and that Hessian's pullback in
-    gradients), and its programs are smaller for it: XLA compiles the reverse-mode gradient
-    through a draped 4 x 4 bending cloth's implicit steps in about two thirds of the time, and
-    a cloth's steps run as fast. (Self-collision keeps `jnp.cross`: its many candidate pairs'
-    Hessian products run faster with the slices, which XLA fuses.)"""
+    gradients), so its programs are smaller and compile faster (`docs/benchmarks.md`).
+    (Self-collision keeps `jnp.cross`: its many candidate pairs' Hessian products run faster
+    with the slices, which XLA fuses.)"""
     return jnp.einsum("ijk,...j,...k->...i", jnp.asarray(_LEVI_CIVITA, jnp.result_type(a, b)), a, b)
 
 

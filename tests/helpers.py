@@ -1,7 +1,9 @@
 """Independent references for the tests (Witkin's explicit force laws, written out in numpy),
-central finite differences, and one compiled program for a value and its derivative."""
+central finite differences, one compiled program for a value and its derivative, and the
+derivatives of an energy that implicit steps and their gradients take."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -46,3 +48,11 @@ def value_and_derivative(loss, argnums=0, forward=False):
         with_value = jax.jacfwd(lambda *a: twice(loss(*a)), argnums=argnums, has_aux=True)
         return jax.jit(lambda *a: tuple(reversed(with_value(*a))))
     return jax.jit(jax.value_and_grad(loss, argnums=argnums))
+
+
+def step_derivatives(energy, x, v):
+    """What an implicit step and its gradient take of a scalar `energy(x)`: its gradient, its
+    Hessian product H v (the step's matrix) and the gradient of v.H v (the product's pullback)."""
+    grad = jax.grad(energy)
+    product = lambda x: jax.jvp(grad, (x,), (v,))[1]
+    return grad(x), product(x), jax.grad(lambda x: jnp.vdot(v, product(x)))(x)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
-from helpers import value_and_derivative
+from helpers import step_derivatives, value_and_derivative
 
 
 # A force's energy at positions `x`, one compiled program per force and shape (evaluated op by
@@ -144,9 +144,8 @@ def test_bending_derivatives_on_a_millimetre_mesh_in_float32_are_float64s():
     v = rng.normal(size=x.shape)
 
     def derivatives(bending, x, v):
-        energy = lambda x: bending.potential_energy(x, None, 0.0)
-        product = lambda x: jax.jvp(jax.grad(energy), (x,), (v,))[1]
-        return -jax.grad(energy)(x), product(x), jax.grad(lambda x: jnp.vdot(v, product(x)))(x)
+        grad, product, third = step_derivatives(lambda x: bending.potential_energy(x, None, 0.0), x, v)
+        return -grad, product, third
 
     single = eqx.filter_jit(derivatives)(system.forces[4], jnp.asarray(x), jnp.asarray(v, jnp.float32))
     with jax.enable_x64(True):

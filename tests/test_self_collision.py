@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import jaxparticles as jp
+from helpers import step_derivatives
 from problems import nearest_non_adjacent
 from jaxparticles._forces.self_collision import mesh_edges, point_triangle_distance, segment_distance
 
@@ -81,9 +82,7 @@ def test_distance_derivatives_between_millimetre_elements_in_float32_are_float64
         @jax.jit
         @jax.vmap
         def derivatives(z, v):
-            grad = lambda z: jax.grad(lambda z: distance(*z))(z)
-            product = lambda z: jax.jvp(grad, (z,), (v,))[1]
-            return grad(z), product(z), jax.grad(lambda z: jnp.vdot(v, product(z)))(z)
+            return step_derivatives(lambda z: distance(*z), z, v)
 
         single = derivatives(jnp.asarray(z, jnp.float32), jnp.asarray(v, jnp.float32))
         with jax.enable_x64(True):
